@@ -1,0 +1,35 @@
+# Set-up on a fresh machine: `make demo` or `make test` (each creates .venv first).
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+OUT ?= runs/demo
+
+.PHONY: demo test test-slow lint bench clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	# CPU build of PyTorch kept on this machine; must come before the package.
+	$(BIN)/python -m pip install --quiet torch==2.13.0
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $@
+
+.venv: $(VENV)/.installed
+
+demo: .venv
+	$(BIN)/dreamfill field calibrate --trials 20 --json $(OUT)/calibration.json
+
+lint: .venv
+	$(BIN)/ruff check dreamfill tests benchmarks
+
+test: lint
+	$(BIN)/python -m pytest -q
+
+test-slow: .venv
+	$(BIN)/python -m pytest -q -m slow
+
+bench: .venv
+	$(BIN)/python benchmarks/field_speed.py
+
+clean:
+	rm -rf $(VENV) runs

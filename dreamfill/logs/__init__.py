@@ -1,0 +1,1 @@
+"""Recorded logs, their validation and import, and automatic labelling of bucket fillings."""
