@@ -17,7 +17,7 @@ $(VENV)/.installed: pyproject.toml
 .venv: $(VENV)/.installed
 
 demo: .venv
-	$(BIN)/dreamfill field calibrate --trials 20 --json $(OUT)/calibration.json
+	$(BIN)/dreamfill field calibrate --trials 20 --json $(OUT)/calibration.json --force
 
 lint: .venv
 	$(BIN)/ruff check dreamfill tests benchmarks

@@ -1,11 +1,25 @@
-"""CLI commands of the world-model stage."""
+"""CLI commands of the world-model stage: model-info, train-wm, eval-wm."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Annotated
+
 import typer
 
-from dreamfill.worldmodel import WorldModel, count_parameters
-from dreamfill.worldmodel.presets import model_config
+from dreamfill.errors import ConfigError, UserError
+
+# torch and the world model are imported inside the commands: `dreamfill --help` and the other
+# stages' commands should not pay for loading torch.
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    tmp.replace(path)
 
 
 def register(app: typer.Typer) -> None:
@@ -16,8 +30,153 @@ def register(app: typer.Typer) -> None:
         preset: str = typer.Option("paper", help="world-model preset name or a TOML file"),
     ) -> None:
         """Print the world model's architecture and trainable parameter count."""
+        from dreamfill.worldmodel import WorldModel, count_parameters
+        from dreamfill.worldmodel.presets import model_config
+
         config = model_config(preset)
         model = WorldModel(config)
         typer.echo(f"preset: {preset}")
         typer.echo(f"hidden units: {config.hidden_size}, mixtures: {config.n_mixtures}")
         typer.echo(f"trainable parameters: {count_parameters(model)}")
+
+    @app.command("train-wm")
+    def train_wm(
+        data: Annotated[Path, typer.Option(help="fills Parquet file to learn from")],
+        out: Annotated[Path, typer.Option(help="run directory (best/, last/, tensorboard/)")],
+        preset: str = typer.Option(
+            None,
+            help="'quick', 'paper' or a TOML file (default: quick; with --resume: the saved one)",
+        ),
+        resume: bool = typer.Option(False, help="continue the run in --out from last/"),
+        precision: str = typer.Option(None, help="float32 or bf16 (default: the preset's)"),
+        device: str = typer.Option("cpu", help="cpu, cuda or cuda:N"),
+        seed: int = typer.Option(None, help="override the preset's seed"),
+        max_epochs: int = typer.Option(None, help="override the preset's max_epochs"),
+        max_batches: int = typer.Option(
+            None, help="stop after this many batches (resume later with --resume)"
+        ),
+    ) -> None:
+        """Train the world model (Adam, whole-filling BPTT, early stopping on the 5 % split).
+
+        Runs unchanged under `torchrun --nproc-per-node N` (DDP).
+        """
+        from dreamfill.logs.fills import read_fills
+        from dreamfill.worldmodel.checkpoint import LAST, load_checkpoint
+        from dreamfill.worldmodel.presets import load_preset, preset_toml
+        from dreamfill.worldmodel.train import TrainConfig, train
+
+        if resume and preset is None:
+            saved = load_checkpoint(out / LAST)
+            model_cfg = saved.config
+            try:
+                train_cfg = TrainConfig(**saved.train_config)
+            except TypeError as err:
+                raise ConfigError(
+                    f"{out / LAST}: saved train config is unreadable ({err})"
+                ) from err
+            preset_name = saved.meta.get("preset", "?")
+        else:
+            preset_name = preset or "quick"
+            model_cfg, train_cfg = load_preset(preset_name)
+        overrides = {"precision": precision, "seed": seed, "max_epochs": max_epochs}
+        train_cfg = dataclasses.replace(
+            train_cfg, **{k: v for k, v in overrides.items() if v is not None}
+        )
+        fills = read_fills(data)
+        rank0 = int(os.environ.get("RANK", "0")) == 0
+        result = train(
+            fills,
+            model_cfg,
+            train_cfg,
+            out,
+            resume=resume,
+            device=device,
+            max_batches=max_batches,
+            source=str(data),
+            log=typer.echo if rank0 else (lambda *_: None),
+            extra={"preset": preset_name},
+        )
+        if rank0:
+            (out / "preset.toml").write_text(preset_toml(model_cfg, train_cfg))
+            state = "finished" if result.finished else "stopped (resume with --resume)"
+            typer.echo(
+                f"{state} after {result.epochs} epochs"
+                + (" (early stopping)" if result.stopped_early else "")
+                + f"; best held-out NLL {result.best_nll:.4f} nats per predicted value; "
+                f"{result.samples_per_s:,.0f} samples/s; model in {out / 'best'}"
+            )
+
+    @app.command("eval-wm")
+    def eval_wm(
+        model: Annotated[Path, typer.Option(help="checkpoint or train-wm run directory")],
+        data: Annotated[Path, typer.Option(help="fills Parquet file to evaluate on")],
+        out: Annotated[Path, typer.Option(help="directory for metrics.json and the figures")],
+        fill_id: int = typer.Option(None, help="filling shown in the horizons figure"),
+        kappa: float = typer.Option(0.0, help="sampling temperature of the predictions"),
+        seed: int = typer.Option(0, help="seed of the sampling when kappa > 0"),
+        filter_: bool = typer.Option(
+            True, "--filter/--no-filter", help="apply the paper's filter (§5.1) first"
+        ),
+        device: str = typer.Option("cpu", help="cpu, cuda or cuda:N"),
+        overwrite: bool = typer.Option(False, help="replace an existing metrics.json"),
+    ) -> None:
+        """Evaluate at horizons 1, 10, T (§6.1): RMSE per signal, final-mass MAPE, figures."""
+        import polars as pl
+        import torch
+
+        from dreamfill.dataset import Sequences, filter_fills
+        from dreamfill.worldmodel.checkpoint import check_data_signals, load_checkpoint
+        from dreamfill.worldmodel.evaluate import (
+            TARGET_MAPE_PAPER,
+            TARGET_MAPE_QUICK,
+            WARMUP,
+            EvalConfig,
+            finite,
+            format_metrics,
+            metrics,
+            plot_horizons,
+            plot_mass,
+            rollouts,
+        )
+        from dreamfill.worldmodel.train import resolve_device
+
+        metrics_path = out / "metrics.json"
+        if metrics_path.exists() and not overwrite:
+            raise UserError(f"{metrics_path}: already exists; pass --overwrite to replace it")
+        dev = resolve_device(device)
+        ckpt = load_checkpoint(model, map_location=dev)
+        fills = check_data_signals(ckpt, data)
+        if filter_:
+            fills, report = filter_fills(fills)
+            typer.echo(report.summary())
+        short = fills.group_by("fill_id").len().filter(pl.col("len") < WARMUP + 2)["fill_id"]
+        if short.len():
+            typer.echo(f"skipping {short.len()} fillings shorter than {WARMUP + 2} samples")
+            fills = fills.filter(~pl.col("fill_id").is_in(short.implode()))
+        if fills.height == 0:
+            raise UserError(f"{data}: no filling left to evaluate")
+        seqs = Sequences(fills, ckpt.normalizer)
+        config = EvalConfig(kappa=kappa, seed=seed)
+        with torch.inference_mode():
+            result = rollouts(ckpt.model, seqs, config)
+        preset = ckpt.meta.get("preset")
+        target = {"paper": TARGET_MAPE_PAPER, "quick": TARGET_MAPE_QUICK}.get(preset)
+        m = metrics(seqs, result, target)
+        m["model"] = str(ckpt.directory)
+        m["data"] = str(data)
+        m["preset"] = preset
+        m["eval_config"] = dataclasses.asdict(config)
+        if not finite(m):
+            raise UserError(f"{ckpt.directory}: the model predicts NaN or inf on {data}")
+        out.mkdir(parents=True, exist_ok=True)
+        position = 0
+        if fill_id is not None:
+            hits = (seqs.fill_ids == fill_id).nonzero()[0]
+            if len(hits) == 0:
+                raise UserError(f"{data}: no filling with fill_id {fill_id} (after filtering)")
+            position = int(hits[0])
+        plot_horizons(seqs, result, position, out / "horizons.png")
+        plot_mass(m, out / "mass.png")
+        _write_json_atomic(metrics_path, m)
+        typer.echo(format_metrics(m))
+        typer.echo(f"wrote {metrics_path}, {out / 'horizons.png'}, {out / 'mass.png'}")

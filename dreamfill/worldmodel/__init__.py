@@ -1,12 +1,27 @@
 """The world model: LSTM + mixture density network (§3.1, §4.3.1)."""
 
+from dreamfill.worldmodel.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
 from dreamfill.worldmodel.model import (
+    MASS_INDEX,
     Mixture,
     ModelConfig,
     WorldModel,
     count_parameters,
+    marginal,
     mixture_log_prob,
     sample,
 )
 
-__all__ = ["Mixture", "ModelConfig", "WorldModel", "count_parameters", "mixture_log_prob", "sample"]
+__all__ = [
+    "MASS_INDEX",
+    "Checkpoint",
+    "Mixture",
+    "ModelConfig",
+    "WorldModel",
+    "count_parameters",
+    "load_checkpoint",
+    "marginal",
+    "mixture_log_prob",
+    "sample",
+    "save_checkpoint",
+]

@@ -1,21 +1,104 @@
-"""World-model presets by name: the one place they are defined."""
+"""World-model presets by name, and TOML preset files: the one place they are defined.
+
+A TOML preset has a `[model]` table (ModelConfig fields) and a `[train]` table (TrainConfig
+fields); `base = "quick"` at the top starts from a named preset and overrides what it lists.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import tomllib
+from pathlib import Path
+
 from dreamfill.errors import ConfigError
 from dreamfill.worldmodel.model import ModelConfig
+from dreamfill.worldmodel.train import TrainConfig
 
 MODEL_PRESETS: dict[str, ModelConfig] = {
+    # §5.2: one LSTM layer of 512 units, M = 3 — 1 096 237 trainable parameters.
     "paper": ModelConfig(hidden_size=512, n_mixtures=3),
+    # Small enough to train in minutes on 2 CPU cores.
     "quick": ModelConfig(hidden_size=64, n_mixtures=3),
+}
+TRAIN_PRESETS: dict[str, TrainConfig] = {
+    "paper": TrainConfig(batch_size=64, lr=1e-3, max_epochs=100, patience=10),
+    # mass_weight 100: with Eq. 10's weight 1 the small model learned no final mass at all
+    # (held-out mass NLL 1.17 nats, MAPE equal to predicting the mean); 100 gave 0.90.
+    "quick": TrainConfig(batch_size=16, lr=3e-3, max_epochs=40, patience=6, mass_weight=100.0),
 }
 
 
 def model_config(preset: str) -> ModelConfig:
-    """The architecture of a named preset."""
-    try:
-        return MODEL_PRESETS[preset]
-    except KeyError:
+    """The architecture of a named preset or a TOML preset file."""
+    return load_preset(preset)[0]
+
+
+def load_preset(preset: str | Path) -> tuple[ModelConfig, TrainConfig]:
+    """(ModelConfig, TrainConfig) of a preset name ('quick', 'paper') or a TOML file."""
+    name = str(preset)
+    if name in MODEL_PRESETS:
+        return MODEL_PRESETS[name], TRAIN_PRESETS[name]
+    path = Path(name)
+    if path.suffix != ".toml" and not path.is_file():
         raise ConfigError(
-            f"unknown preset {preset!r}; expected one of {list(MODEL_PRESETS)}"
-        ) from None
+            f"unknown preset {name!r}; expected one of {list(MODEL_PRESETS)} or a .toml file"
+        )
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such preset file")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: not valid TOML ({err})") from err
+    unknown = set(doc) - {"base", "model", "train"}
+    if unknown:
+        raise ConfigError(
+            f"{path}: unknown top-level key(s) {sorted(unknown)}; expected 'base', [model], [train]"
+        )
+    base = doc.get("base", "paper")
+    if base not in MODEL_PRESETS:
+        raise ConfigError(f"{path}: base = {base!r}; expected one of {list(MODEL_PRESETS)}")
+    model = _override(MODEL_PRESETS[base], doc.get("model", {}), path, "model")
+    train = _override(TRAIN_PRESETS[base], doc.get("train", {}), path, "train")
+    return model, train
+
+
+def _override(config, table, path: Path, section: str):
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: [{section}] must be a table")
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    for key, value in table.items():
+        if key not in fields:
+            raise ConfigError(
+                f"{path}: [{section}] has unknown field {key!r}; expected one of {list(fields)}"
+            )
+        expected = type(getattr(config, key))
+        ok = isinstance(value, expected) or (expected is float and isinstance(value, int))
+        if not ok or isinstance(value, bool) != (expected is bool):
+            raise ConfigError(
+                f"{path}: [{section}] field {key!r} = {value!r}, expected a {expected.__name__}"
+            )
+    try:
+        return dataclasses.replace(
+            config, **{k: type(getattr(config, k))(v) for k, v in table.items()}
+        )
+    except ConfigError as err:
+        raise ConfigError(f"{path}: [{section}] {err}") from err
+
+
+def preset_toml(model: ModelConfig, train: TrainConfig) -> str:
+    """A TOML preset file that reproduces these configs."""
+    lines = []
+    for section, config in (("model", model), ("train", train)):
+        lines.append(f"[{section}]")
+        for k, v in dataclasses.asdict(config).items():
+            lines.append(f"{k} = {_toml_value(v)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    return repr(v)

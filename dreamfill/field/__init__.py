@@ -1,0 +1,79 @@
+"""The field: a physics model of wheel loaders filling their buckets from piles (FIELD.md).
+
+API (for the logs stage and everything after it)::
+
+    from dreamfill.field import MACHINES, MATERIALS, make_piles, simulate_cycles, make_controller
+
+    piles = make_piles(["gravel-0-64"] * 8, seed=1)          # PileBatch, state of 8 piles
+    ctrls = [make_controller("op-a", seed=i) for i in range(8)]
+    records, piles = simulate_cycles(MACHINES["L576"], piles, ctrls, seed=2)
+    # again on the same piles: they lost what entered the buckets and relaxed
+    records2, piles = simulate_cycles(MACHINES["L576"], piles, ctrls, seed=3)
+
+`simulate_cycles(machine, piles, controllers, seed, max_time=...)` runs N full cycles (§4.2)
+in one batch (machine i on pile i under controller i) and returns `(records, piles_after)`.
+`piles` is a `PileBatch` (or a list of materials/names for fresh piles). Each `CycleRecord`
+holds `t` [n] (s from the cycle start, every 15 ms), `obs` [n, 6] float32 (OBSERVATIONS order,
+signal units, sensor noise included), `act` [n, 3] float32 (ACTIONS order, what the machine
+received), `phase` [n] int8 (0 approach, 1 loading, 2 exit), `penetration_index` (first
+loading sample), `exit_index` (first exit sample), `mass_true` / `mass_weighed` [kg] (weighed
+after the exit, ±1–2 %), `loading_time` [s], `outcome` ("filled", "stuck", "truncated"),
+`success`, `material`, `pile_id`, `controller`, `peak_f_lift`, `peak_f_tilt` [kN].
+
+Controllers: `OPERATORS` (name → OperatorParams; six experts over three strategies, `.site`
+says where they work), `make_controller(name, seed)` for an expert, "random" or "push-no-lift".
+Each has `reset()` and `act(obs, view=None) -> action`; its random stream is (seed, filling
+number), so reusing a controller for the next filling gives a different, reproducible one.
+In `simulate_cycles` the scripted operators also get `view`, how full the bucket looks (a
+human operator's eyes, not a sensor signal: the weight is never an observation); without it
+(e.g. in `FieldEnv`) they finish on boom angle or time only.
+
+Seeds: `seed` is an int (machine i uses child i of SeedSequence(seed)) or one seed per machine;
+`seed_sequences(s, n)[i]` as a one-element list reproduces machine i of a batch exactly.
+Fresh piles from materials use an independent stream of the same seed. Each pile strip holds
+roughly 300 t (about 35 fillings); `piles.mass(machine.bucket_width)` tells what is left, and
+an approach that finds no face within 15 s ends as "truncated" with no loading samples.
+
+`Field(machine, piles, seed)` is the batched stepping API underneath (state arrays [N],
+`step(u_loading)` every 15 ms, phases and weighing included); `FieldEnv` the Gymnasium env of
+the loading phase. Materials and machines: `MATERIALS`, `MACHINES`, `Material.from_toml`,
+`Machine.from_toml`. `dreamfill field calibrate` checks the field against FIELD.md's targets.
+"""
+
+from dreamfill.field.cycle import CycleRecord, simulate_cycles
+from dreamfill.field.env import FieldEnv
+from dreamfill.field.machines import MACHINES, Machine
+from dreamfill.field.materials import MATERIALS, Material
+from dreamfill.field.operators import (
+    OPERATORS,
+    REFERENCE_POLICIES,
+    Controller,
+    Operator,
+    OperatorParams,
+    make_controller,
+)
+from dreamfill.field.pile import PileBatch, concat_piles, make_piles, relax
+from dreamfill.field.seeding import seed_sequences
+from dreamfill.field.sim import Field
+
+__all__ = [
+    "MACHINES",
+    "MATERIALS",
+    "OPERATORS",
+    "REFERENCE_POLICIES",
+    "Controller",
+    "CycleRecord",
+    "Field",
+    "FieldEnv",
+    "Machine",
+    "Material",
+    "Operator",
+    "OperatorParams",
+    "PileBatch",
+    "concat_piles",
+    "make_controller",
+    "make_piles",
+    "relax",
+    "seed_sequences",
+    "simulate_cycles",
+]

@@ -1,0 +1,357 @@
+"""Import recordings into dreamfill logs: plain CSV at 15 ms, and ROS 2 bags (SQLite3 / MCAP).
+
+Both paths end in the same validation as `read_log` (`RowChecker`), with errors naming the
+source file, and write a log atomically; an existing output is never replaced.
+
+ROS 2 bags are read with the `rosbags` library (no ROS installation). A mapping file (TOML)
+says which topic and field carries each signal:
+
+    [identifiers]              # constant for the recording
+    machine = "L576"
+    operator = "op-1"
+    site = "site-1"
+
+    [signals.theta_tilt]       # one table per log column (all of SIGNAL_COLUMNS, m_scale,
+    topic = "/loader/joints"   # m_scale_valid)
+    field = "position[0]"      # attribute path into the message, with [i] for arrays
+    scale = 57.29577951308232  # value = raw × scale + offset (here rad → deg)
+    offset = 0.0
+
+    [resample]
+    max_age = 0.1              # [s] a value older than this at a 15 ms tick is missing
+    use_header_stamp = false   # true: header.stamp; false: the bag's receive time
+
+Each signal is resampled to a 15 ms grid by sample-and-hold — the latest message at or before
+each tick, which is what a controller running at 15 ms sees. Ticks where any signal is older
+than `max_age` are left out, so the log shows a gap there instead of a held value. The mapped
+values of one bag are held in memory as numbers (import long recordings bag by bag); CSV is
+streamed in blocks.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import pyarrow.csv as pacsv
+
+from dreamfill.errors import ConfigError, LogError, UserError
+from dreamfill.logs.log import (
+    CHUNK_ROWS,
+    IDENTIFIERS,
+    LOG_SCHEMA,
+    LOG_UNITS,
+    SIGNAL_COLUMNS,
+    LogWriter,
+    RowChecker,
+)
+from dreamfill.signals import DT
+
+CSV_BLOCK_BYTES = 16 << 20
+"""CSV is read in blocks of this many bytes (bounded memory)."""
+_HEADER = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(?:\[\s*([^\]]*?)\s*\])?\s*$")
+_TRUE = {"1", "true", "True", "TRUE", "yes"}
+_FALSE = {"0", "false", "False", "FALSE", "no"}
+
+
+def _parse_header(path: Path, names: list[str]) -> dict[str, str]:
+    """Map raw header cells (`name` or `name [unit]`) to column names; check units."""
+    out = {}
+    for raw in names:
+        match = _HEADER.match(raw)
+        if not match:
+            raise LogError(f"{path}: header cell {raw!r} is not `name` or `name [unit]`")
+        name, unit = match.group(1), match.group(2)
+        if unit is not None and name in LOG_UNITS and unit != LOG_UNITS[name]:
+            raise LogError(
+                f"{path}: header gives column {name!r} the unit {unit!r}, expected "
+                f"{LOG_UNITS[name]!r} (convert the values first)"
+            )
+        out[raw] = name
+    return out
+
+
+def _cast_column(path: Path, df: pl.DataFrame, name: str, dtype, row0: int) -> pl.Series:
+    col = df.get_column(name)
+    if dtype == pl.Boolean():
+        text = col.str.strip_chars()
+        bad = ~(text.is_in(list(_TRUE | _FALSE)))
+        if bad.any():
+            i = int(bad.arg_max())
+            raise LogError(
+                f"{path}: column {name!r} has {col[i]!r} at row {row0 + i}; expected 0/1 or "
+                "true/false"
+            )
+        return text.is_in(list(_TRUE)).alias(name)
+    if dtype == pl.String():
+        return col
+    cast = col.str.strip_chars().cast(pl.Float64, strict=False)
+    bad = cast.is_null() & col.is_not_null()
+    if bad.any():
+        i = int(bad.arg_max())
+        raise LogError(
+            f"{path}: column {name!r} has {col[i]!r} at row {row0 + i}; expected a number"
+        )
+    return cast.cast(dtype)
+
+
+def import_csv(
+    csv_path: str | Path,
+    out: str | Path,
+    identifiers: dict[str, str] | None = None,
+) -> tuple[Path, RowChecker]:
+    """Convert a CSV with a header (`t`, the signals, `m_scale`, `m_scale_valid`, and the
+    identifiers unless given as constants) into a log. `t` in seconds, 15 ms apart."""
+    csv_path = Path(csv_path)
+    identifiers = {k: v for k, v in (identifiers or {}).items() if v is not None}
+    if not csv_path.is_file():
+        raise LogError(f"{csv_path}: no such CSV file")
+    if csv_path.stat().st_size == 0:
+        raise LogError(f"{csv_path}: empty file; expected a CSV with a header row")
+    with csv_path.open(newline="") as fh:
+        header = next(csv.reader(fh), [])
+    try:
+        # Every column as text: values are parsed below, so errors can name the row.
+        reader = pacsv.open_csv(
+            csv_path,
+            read_options=pacsv.ReadOptions(block_size=CSV_BLOCK_BYTES),
+            convert_options=pacsv.ConvertOptions(
+                column_types={h: pa.string() for h in header}, strings_can_be_null=False
+            ),
+        )
+    except pa.ArrowInvalid as err:
+        raise LogError(f"{csv_path}: not a readable CSV ({err})") from err
+    names = _parse_header(csv_path, reader.schema.names)
+    given = set(names.values()) | set(identifiers)
+    missing = [c for c in LOG_SCHEMA if c not in given]
+    extra = [raw for raw, c in names.items() if c not in LOG_SCHEMA]
+    if missing:
+        hint = " (or pass them as options)" if set(missing) & set(IDENTIFIERS) else ""
+        raise LogError(
+            f"{csv_path}: missing column(s) {missing}{hint}; expected {list(LOG_SCHEMA)}"
+        )
+    if extra:
+        raise LogError(f"{csv_path}: unknown column(s) {extra}; expected only {list(LOG_SCHEMA)}")
+    checker = RowChecker(csv_path)
+    with LogWriter(out) as writer:
+        while True:
+            try:
+                batch = reader.read_next_batch()
+            except StopIteration:
+                break
+            except pa.ArrowInvalid as err:
+                raise LogError(
+                    f"{csv_path}: broken CSV after row {checker.rows} ({err}); "
+                    "expected one value per header column on every line"
+                ) from err
+            raw = pl.from_arrow(pa.Table.from_batches([batch])).rename(names)
+            df = pl.DataFrame(
+                [
+                    _cast_column(csv_path, raw, c, d, checker.rows)
+                    if c in raw.columns
+                    else pl.Series(c, [identifiers[c]] * raw.height, dtype=pl.String)
+                    for c, d in LOG_SCHEMA.items()
+                ]
+            )
+            for piece in checker.pieces(df):
+                writer.write(piece.data)
+        checker.finish()
+    return Path(out), checker
+
+
+# --- ROS 2 bags ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SignalSource:
+    """Where one log column comes from in a bag."""
+
+    topic: str
+    """ROS topic name."""
+    field: str
+    """Attribute path into the message, e.g. `position[0]` or `data`."""
+    scale: float = 1.0
+    """Multiplier to the signal's unit (value = raw × scale + offset)."""
+    offset: float = 0.0
+    """Added after scaling."""
+
+
+@dataclass(frozen=True)
+class BagMapping:
+    """A rosbag mapping file, parsed."""
+
+    signals: dict[str, SignalSource]
+    """Source of each numeric/boolean log column."""
+    identifiers: dict[str, str]
+    """machine, operator, site: constant for the recording."""
+    max_age: float = 0.1
+    """[s] a held value older than this at a tick counts as missing (a gap)."""
+    use_header_stamp: bool = False
+    """Take time from the message's header.stamp instead of the bag's receive time."""
+
+
+def read_mapping(path: str | Path) -> BagMapping:
+    """Parse and check a mapping TOML (see the module docstring for the form)."""
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such mapping file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML ({err})") from err
+    needed = [*SIGNAL_COLUMNS, "m_scale", "m_scale_valid"]
+    table = doc.get("signals", {})
+    missing = [c for c in needed if c not in table]
+    if missing:
+        raise ConfigError(f"{path}: [signals] lacks {missing}; each needs topic and field")
+    unknown = [c for c in table if c not in needed]
+    if unknown:
+        raise ConfigError(f"{path}: [signals] has unknown column(s) {unknown}; expected {needed}")
+    signals = {}
+    for name in needed:
+        entry = table[name]
+        try:
+            signals[name] = SignalSource(
+                topic=str(entry["topic"]),
+                field=str(entry["field"]),
+                scale=float(entry.get("scale", 1.0)),
+                offset=float(entry.get("offset", 0.0)),
+            )
+        except (KeyError, TypeError, ValueError) as err:
+            raise ConfigError(
+                f'{path}: [signals.{name}] needs topic = "..." and field = "..." '
+                f"(optional numbers scale, offset); problem: {err!r}"
+            ) from err
+    ids = doc.get("identifiers", {})
+    missing_ids = [k for k in IDENTIFIERS if not isinstance(ids.get(k), str)]
+    if missing_ids:
+        raise ConfigError(f"{path}: [identifiers] lacks {missing_ids} (strings)")
+    resample = doc.get("resample", {})
+    try:
+        max_age = float(resample.get("max_age", 0.1))
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{path}: [resample] max_age must be seconds ({err})") from err
+    if max_age < DT:
+        raise ConfigError(f"{path}: [resample] max_age = {max_age} s is below the 15 ms tick")
+    return BagMapping(
+        signals=signals,
+        identifiers={k: ids[k] for k in IDENTIFIERS},
+        max_age=max_age,
+        use_header_stamp=bool(resample.get("use_header_stamp", False)),
+    )
+
+
+_PATH_PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
+
+
+def _getter(field_path: str):
+    parts = []
+    for token in field_path.split("."):
+        m = _PATH_PART.fullmatch(token)
+        if not m:
+            raise ValueError(f"bad field path {field_path!r}")
+        parts.append((m.group(1), [int(i) for i in re.findall(r"\d+", m.group(2))]))
+
+    def get(msg):
+        for attr, indices in parts:
+            msg = getattr(msg, attr)
+            for i in indices:
+                msg = msg[i]
+        return msg
+
+    return get
+
+
+def _stamp(msg) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+def import_rosbag(
+    bag: str | Path, mapping: BagMapping, out: str | Path, mapping_path: str | Path = "<mapping>"
+) -> tuple[Path, RowChecker]:
+    """Read a ROS 2 bag (directory with SQLite3 or MCAP storage), map and resample to 15 ms,
+    validate and write a log."""
+    from rosbags.highlevel import AnyReader, AnyReaderError
+    from rosbags.typesys import Stores, get_typestore
+
+    bag = Path(bag)
+    if not bag.exists():
+        raise LogError(f"{bag}: no such bag")
+    series: dict[str, tuple[list[int], list[float]]] = {c: ([], []) for c in mapping.signals}
+    by_topic: dict[str, list[tuple[str, SignalSource, object]]] = {}
+    for name, src in mapping.signals.items():
+        try:
+            by_topic.setdefault(src.topic, []).append((name, src, _getter(src.field)))
+        except ValueError as err:
+            raise ConfigError(f"{mapping_path}: [signals.{name}] {err}") from err
+    try:
+        with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+            topics = {c.topic for c in reader.connections}
+            absent = sorted(set(by_topic) - topics)
+            if absent:
+                raise LogError(
+                    f"{bag}: topic(s) {absent} named in {mapping_path} are not in the bag; "
+                    f"it has {sorted(topics)}"
+                )
+            conns = [c for c in reader.connections if c.topic in by_topic]
+            for conn, timestamp, raw in reader.messages(connections=conns):
+                msg = reader.deserialize(raw, conn.msgtype)
+                stamp = _stamp(msg) if mapping.use_header_stamp else timestamp
+                for name, src, get in by_topic[conn.topic]:
+                    try:
+                        value = float(get(msg))
+                    except (AttributeError, IndexError, TypeError, ValueError) as err:
+                        raise LogError(
+                            f"{bag}: topic {src.topic!r} ({conn.msgtype}) has no number at "
+                            f"field {src.field!r} for column {name!r} ({err}); "
+                            f"fix [signals.{name}] in {mapping_path}"
+                        ) from err
+                    series[name][0].append(stamp)
+                    series[name][1].append(value * src.scale + src.offset)
+    except AnyReaderError as err:
+        raise LogError(f"{bag}: not a readable ROS 2 bag ({err})") from err
+    empty = [c for c, (ts, _) in series.items() if not ts]
+    if empty:
+        raise LogError(f"{bag}: no messages for column(s) {empty}")
+    return _resample_and_write(bag, series, mapping, out)
+
+
+def _resample_and_write(bag, series, mapping: BagMapping, out) -> tuple[Path, RowChecker]:
+    """Sample-and-hold each signal onto a 15 ms grid over the time all signals cover."""
+    arrays = {}
+    for name, (ts, vs) in series.items():
+        order = np.argsort(np.asarray(ts, dtype=np.int64), kind="stable")
+        arrays[name] = (np.asarray(ts, dtype=np.int64)[order], np.asarray(vs)[order])
+    t0 = max(int(a[0][0]) for a in arrays.values())
+    t1 = min(int(a[0][-1]) for a in arrays.values())
+    dt_ns = int(round(DT * 1e9))
+    if t1 <= t0:
+        raise LogError(f"{bag}: the mapped topics never overlap in time; nothing to import")
+    grid = np.arange(t0, t1 + 1, dt_ns, dtype=np.int64)
+    keep = np.ones(len(grid), dtype=bool)
+    cols = {"t": grid / 1e9}
+    max_age_ns = int(mapping.max_age * 1e9)
+    for name, (ts, vs) in arrays.items():
+        i = np.searchsorted(ts, grid, side="right") - 1  # latest message at or before the tick
+        keep &= grid - ts[i] <= max_age_ns
+        cols[name] = vs[i]
+    cols["m_scale_valid"] = cols["m_scale_valid"] > 0.5
+    df = pl.DataFrame(cols).filter(pl.Series(keep))
+    df = df.with_columns(**{k: pl.lit(v) for k, v in mapping.identifiers.items()}).select(
+        [pl.col(c).cast(d) for c, d in LOG_SCHEMA.items()]
+    )
+    if df.height == 0:
+        raise UserError(f"{bag}: every 15 ms tick has a signal older than max_age")
+    checker = RowChecker(bag)
+    with LogWriter(out) as writer:
+        for start in range(0, df.height, CHUNK_ROWS):
+            for piece in checker.pieces(df.slice(start, CHUNK_ROWS)):
+                writer.write(piece.data)
+        checker.finish()
+    return Path(out), checker

@@ -1,0 +1,251 @@
+"""Evaluating a world model on recorded fillings (§6.1, Fig. 11–12).
+
+Prediction horizons h = 1, 10 and T: after a warm-up on the first WARMUP true observations,
+the model predicts h steps ahead from its own predictions and the recorded commands, then is
+given the next true observation. All horizons run as one batch of step() calls. Predictions
+are drawn at temperature κ (default 0: the mean of the most probable component).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from dreamfill.dataset import Sequences
+from dreamfill.signals import OBSERVATIONS, UNITS
+from dreamfill.worldmodel.model import MASS_INDEX, WorldModel, sample
+
+WARMUP = 4
+"""True observations fed before the model predicts on its own (§6.1)."""
+HORIZONS = ("1", "10", "T")
+
+# Targets of the world-model issue (the paper's 10.5 % is its validation MAPE, §6.1).
+TARGET_MAPE_PAPER = 10.5
+TARGET_MAPE_QUICK = 15.0
+TARGET_H1_REL_RMSE = 0.1
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """How eval-wm evaluates (saved in metrics.json)."""
+
+    kappa: float = 0.0
+    """Sampling temperature of the predictions (0: mean of the most probable component)."""
+    seed: int = 0
+    """Seeds the sampling when kappa > 0."""
+    batch_size: int = 256
+    """Fillings per batch of step() calls."""
+
+
+def _horizon(h: str, length: int) -> int:
+    return length if h == "T" else int(h)
+
+
+@torch.no_grad()
+def rollouts(
+    model: WorldModel,
+    seqs: Sequences,
+    config: EvalConfig = EvalConfig(),
+    progress: bool = True,
+) -> dict:
+    """Predicted observations [signal units] per horizon and the predicted final mass [kg].
+
+    Returns {"pred": {h: list of [T, 6] arrays}, "mass": {h: [F] array}} where row t of a
+    prediction array is the model's estimate of x_t (rows < WARMUP + 1 copy the truth) and
+    the mass is read at each filling's last step.
+    """
+    model.eval()
+    device = model.head.weight.device
+    norm = seqs.normalizer
+    gen = torch.Generator(device=device).manual_seed(config.seed)
+    preds: dict[str, list[np.ndarray]] = {h: [] for h in HORIZONS}
+    masses: dict[str, list[np.ndarray]] = {h: [] for h in HORIZONS}
+    n = len(seqs)
+    starts = range(0, n, config.batch_size)
+    for s in tqdm(starts, desc="eval-wm", disable=not progress, unit="batch"):
+        index = np.arange(s, min(s + config.batch_size, n))
+        batch = seqs.batch(index).to(device)
+        b, length = batch.inputs.shape[:2]
+        nh = len(HORIZONS)
+        inputs = batch.inputs.repeat(nh, 1, 1)  # [H·B, L, 10], horizon-major
+        true_x = inputs[..., : len(OBSERVATIONS)].clone()
+        state = model.initial_state(nh * b, device)
+        x_hat = torch.zeros_like(true_x[:, 0])
+        out = torch.zeros_like(true_x)  # out[:, t] = prediction of x_{t+1}
+        mass = torch.zeros(nh * b, device=device)
+        last = batch.last.repeat(nh)
+        for t in range(length):
+            use_true = torch.tensor(
+                [t < WARMUP or (t - WARMUP) % _horizon(h, length) == 0 for h in HORIZONS],
+                device=device,
+            ).repeat_interleave(b)
+            step_in = inputs[:, t].clone()
+            if t > 0:
+                x_in = torch.where(use_true[:, None], true_x[:, t], x_hat)
+                step_in[:, : len(OBSERVATIONS)] = x_in
+            mixture, state = model.step(step_in, state)
+            y = sample(mixture, config.kappa, gen if config.kappa > 0 else None)
+            x_hat = y[:, :MASS_INDEX]
+            out[:, t] = x_hat
+            at_last = last == t
+            mass[at_last] = y[at_last, MASS_INDEX]
+        obs = norm.decode_obs(out).cpu().numpy()
+        m = norm.decode_mass(mass).cpu().numpy()
+        for k, h in enumerate(HORIZONS):
+            for row, i in enumerate(index):
+                steps = int(seqs.lengths[i]) - 1
+                truth = seqs.obs[seqs.offsets[i] : seqs.offsets[i + 1]].numpy()
+                pred = np.concatenate([truth[: WARMUP + 1], obs[k * b + row, WARMUP:steps]])
+                preds[h].append(pred)
+            masses[h].append(m[k * b : (k + 1) * b])
+    return {"pred": preds, "mass": {h: np.concatenate(v) for h, v in masses.items()}}
+
+
+def metrics(seqs: Sequences, result: dict, preset_target_mape: float | None = None) -> dict:
+    """RMSE per signal and horizon (units and relative to the signal's spread), mass MAPE."""
+    truth = [seqs.obs[seqs.offsets[i] : seqs.offsets[i + 1]].numpy() for i in range(len(seqs))]
+    scored = np.concatenate([x[WARMUP + 1 :] for x in truth])
+    spread = scored.std(0)
+    out: dict = {"n_fills": len(seqs), "n_scored_steps": int(len(scored)), "horizons": {}}
+    for h in HORIZONS:
+        err = np.concatenate(
+            [
+                p[WARMUP + 1 :] - x[WARMUP + 1 :]
+                for p, x in zip(result["pred"][h], truth, strict=True)
+            ]
+        )
+        rmse = np.sqrt((err.astype(np.float64) ** 2).mean(0))
+        out["horizons"][h] = {
+            "rmse": dict(zip(OBSERVATIONS, rmse.tolist(), strict=True)),
+            "rmse_rel": dict(zip(OBSERVATIONS, (rmse / spread).tolist(), strict=True)),
+        }
+    # Reference points: persistence (x̂_{t+1} = x_t) shows how much of the h = 1 error is
+    # sensor noise the model cannot predict; the training-mean mass shows what MAPE is free.
+    step_err = np.concatenate([x[WARMUP + 1 :] - x[WARMUP:-1] for x in truth])
+    persist = np.sqrt((step_err.astype(np.float64) ** 2).mean(0))
+    out["persistence_h1"] = {
+        "rmse": dict(zip(OBSERVATIONS, persist.tolist(), strict=True)),
+        "rmse_rel": dict(zip(OBSERVATIONS, (persist / spread).tolist(), strict=True)),
+    }
+    out["spread"] = dict(zip(OBSERVATIONS, spread.tolist(), strict=True))
+    out["units"] = {k: UNITS[k] for k in OBSERVATIONS}
+    true_m = seqs.mass.astype(np.float64)
+    mass: dict = {"fill_id": seqs.fill_ids.tolist(), "true": true_m.tolist()}
+    for h in HORIZONS:
+        pred_m = result["mass"][h].astype(np.float64)
+        mape = float(np.mean(np.abs(pred_m - true_m) / np.abs(true_m)) * 100.0)
+        mass[f"pred_h{h}"] = pred_m.tolist()
+        mass[f"mape_h{h}"] = mape
+    # The paper's Fig. 12 predicts the weight from the recorded trajectory: h = 1.
+    mass["mape"] = mass["mape_h1"]
+    mean_m = seqs.normalizer.mass_mean
+    mass["mape_training_mean"] = float(np.mean(np.abs(mean_m - true_m) / np.abs(true_m)) * 100)
+    out["mass"] = mass
+    h1 = out["horizons"]["1"]["rmse_rel"]
+    worst = max(h1.values())
+    out["targets"] = {
+        "h1_rmse_rel_max": {"value": worst, "target": TARGET_H1_REL_RMSE},
+        "mass_mape": {
+            "value": mass["mape"],
+            "target": preset_target_mape,
+            "beats_training_mean": mass["mape"] < mass["mape_training_mean"],
+        },
+    }
+    return out
+
+
+def format_metrics(m: dict) -> str:
+    """A plain-text table of the metrics for the console."""
+    lines = [f"{m['n_fills']} fillings, {m['n_scored_steps']} scored steps"]
+    head = f"{'signal':<12}" + "".join(f"{'h=' + h:>20}" for h in HORIZONS)
+    lines += ["RMSE [unit] (relative to the signal's spread):", head]
+    for k in OBSERVATIONS:
+        cells = "".join(
+            f"{m['horizons'][h]['rmse'][k]:>10.3g} ({m['horizons'][h]['rmse_rel'][k]:.3f})"
+            for h in HORIZONS
+        )
+        lines.append(f"{k + ' [' + UNITS[k] + ']':<12}{cells}")
+    persist = "  ".join(f"{k} {m['persistence_h1']['rmse_rel'][k]:.3f}" for k in OBSERVATIONS)
+    lines.append(f"for reference, persistence x(t+1) = x(t), relative RMSE: {persist}")
+    mass = m["mass"]
+    lines.append(
+        "final mass MAPE: "
+        + ", ".join(f"h={h}: {mass[f'mape_h{h}']:.2f} %" for h in HORIZONS)
+        + f" (predicting the training mean: {mass['mape_training_mean']:.2f} %)"
+    )
+    t = m["targets"]
+    h1 = t["h1_rmse_rel_max"]
+    ok = "met" if h1["value"] < h1["target"] else "NOT met"
+    lines.append(
+        f"target h=1 RMSE < {h1['target']} of spread (worst signal {h1['value']:.3f}): {ok}"
+    )
+    mt = t["mass_mape"]
+    if not mt["beats_training_mean"]:
+        lines.append(
+            "warning: the predicted mass is no better than the training mean's "
+            f"({mass['mape_training_mean']:.2f} %); the model has not learned the weight"
+        )
+    if mt["target"] is not None:
+        ok = "met" if mt["value"] <= mt["target"] else "NOT met"
+        lines.append(f"target mass MAPE <= {mt['target']} % (got {mt['value']:.2f} %): {ok}")
+    else:
+        lines.append(
+            f"mass MAPE {mt['value']:.2f} % (targets: paper <= {TARGET_MAPE_PAPER} %, "
+            f"quick <= {TARGET_MAPE_QUICK} %)"
+        )
+    return "\n".join(lines)
+
+
+def plot_horizons(seqs: Sequences, result: dict, position: int, path) -> None:
+    """Fig. 11: the six signals of one filling, true and at the three horizons."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    truth = seqs.obs[seqs.offsets[position] : seqs.offsets[position + 1]].numpy()
+    t = seqs.t[seqs.offsets[position] : seqs.offsets[position + 1]].numpy()
+    fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
+    for j, (ax, name) in enumerate(zip(axes.flat, OBSERVATIONS, strict=True)):
+        ax.plot(t, truth[:, j], color="k", lw=1.5, label="true")
+        for h in HORIZONS:
+            ax.plot(t, result["pred"][h][position][:, j], lw=1.0, label=f"h = {h}")
+        ax.set_ylabel(f"{name} [{UNITS[name]}]")
+    for ax in axes[-1]:
+        ax.set_xlabel("loading time [s]")
+    axes.flat[0].legend(fontsize=8)
+    fig.suptitle(f"fill {int(seqs.fill_ids[position])}: world-model predictions")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_mass(m: dict, path) -> None:
+    """Fig. 12: predicted vs true final mass of every filling."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    true_m = np.asarray(m["mass"]["true"])
+    pred_m = np.asarray(m["mass"]["pred_h1"])
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    ax.scatter(true_m, pred_m, s=12)
+    lo, hi = min(true_m.min(), pred_m.min()), max(true_m.max(), pred_m.max())
+    ax.plot([lo, hi], [lo, hi], color="k", lw=1)
+    ax.set_xlabel("true mass [kg]")
+    ax.set_ylabel("predicted mass [kg]")
+    ax.set_title(f"final mass, MAPE {m['mass']['mape']:.1f} %")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def finite(m: dict) -> bool:
+    """Whether every metric is a finite number (NaN predictions would hide here)."""
+    vals = [v for h in m["horizons"].values() for d in h.values() for v in d.values()]
+    return all(math.isfinite(v) for v in [*vals, m["mass"]["mape"]])

@@ -1,0 +1,508 @@
+"""Training the world model (§4.3.1, §5.2): NLL of Eq. (10), Adam, whole-filling BPTT.
+
+One entry point, `train`, runs the same on one process and under `torchrun` (DDP: gloo on CPU,
+NCCL on GPU). Each rank takes every world-size-th filling of the global batch; the loss is
+normalised by the global number of predicted values, so the averaged gradient equals the
+one-process gradient of the same global batch.
+
+A run directory holds `best/` (lowest held-out NLL: the model later stages use), `last/` (the
+latest state, with optimiser state, for `--resume`) and `tensorboard/`. Batches are a pure
+function of (seed, epoch), so a resumed run ends with the same weights as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from dreamfill.dataset import (
+    SPLIT_BY,
+    Batch,
+    Normalizer,
+    Sequences,
+    epoch_batches,
+    filter_fills,
+    fingerprint,
+    split_fills,
+)
+from dreamfill.errors import CheckpointError, ConfigError, UserError
+from dreamfill.signals import OBSERVATIONS
+from dreamfill.worldmodel.checkpoint import (
+    BEST,
+    LAST,
+    load_checkpoint,
+    load_training_state,
+    remove_stale_temporaries,
+    save_checkpoint,
+)
+from dreamfill.worldmodel.model import (
+    MASS_INDEX,
+    Mixture,
+    ModelConfig,
+    WorldModel,
+    marginal,
+    mixture_log_prob,
+)
+
+PRECISIONS = ("float32", "bf16")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How the world model is trained (saved with every checkpoint)."""
+
+    batch_size: int = 64
+    """Fillings per global batch (split over DDP ranks)."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    grad_clip: float = 1.0
+    """Clip the global gradient norm to this (exploding gradients in long BPTT)."""
+    max_epochs: int = 100
+    """Upper bound on passes over the training split."""
+    patience: int = 10
+    """Early stopping: stop after this many epochs without a better held-out NLL."""
+    test_fraction: float = 0.05
+    """Held-out share of the fillings (the paper: 5 %, §5.2)."""
+    split_by: str = "fill"
+    """Split unit: 'fill', 'pile' or 'site'."""
+    seed: int = 0
+    """Seeds weight initialisation, the split and the batch order."""
+    mass_weight: float = 1.0
+    """Weight of the final-mass NLL term in the optimised loss (Eq. 10: 1)."""
+    precision: str = "float32"
+    """'float32', or 'bf16' autocast (CPUs with AVX512-BF16/AMX, or GPUs with bf16)."""
+    filter: bool = True
+    """Apply the paper's filter (§5.1: < 15 s, > 6 000 kg) before splitting."""
+    checkpoint_every: int = 0
+    """Also save `last/` every this many batches (0: only at the end of each epoch)."""
+
+    def __post_init__(self) -> None:
+        checks = {
+            "batch_size": self.batch_size >= 1,
+            "lr": self.lr > 0,
+            "grad_clip": self.grad_clip > 0,
+            "max_epochs": self.max_epochs >= 1,
+            "patience": self.patience >= 1,
+            "test_fraction": 0 < self.test_fraction < 1,
+            "split_by": self.split_by in SPLIT_BY,
+            "mass_weight": self.mass_weight >= 0,
+            "precision": self.precision in PRECISIONS,
+            "checkpoint_every": self.checkpoint_every >= 0,
+        }
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ConfigError(
+                f"train config field {bad[0]!r} = {getattr(self, bad[0])!r} is invalid "
+                f"(batch_size/max_epochs/patience >= 1, lr/grad_clip > 0, test_fraction in "
+                f"(0, 1), split_by in {SPLIT_BY}, precision in {PRECISIONS})"
+            )
+
+
+class TrainingDiverged(UserError):
+    """The loss became NaN or inf; the last good checkpoint is kept."""
+
+
+# --- the loss (Eq. 10) -----------------------------------------------------------------------
+
+
+def sequence_nll(mixture: Mixture, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Summed NLL of x_{t+1} over real steps and of m at each filling's last step.
+
+    Returns (nll_x_sum, nll_m_sum, values): the NLL of the observations (marginal over x), of
+    the final mass (marginal over m) and the number of predicted values they cover
+    (6 per step + 1 per filling). Computed in float32 whatever the autocast precision.
+    """
+    mix = Mixture(*(v.float() for v in mixture))
+    lp_x = mixture_log_prob(*marginal(mix, slice(0, MASS_INDEX)), batch.target_x)
+    nll_x = -(lp_x * batch.mask).sum()
+    rows = torch.arange(batch.last.shape[0], device=batch.last.device)
+    last = Mixture(*(v[rows, batch.last] for v in marginal(mix, MASS_INDEX)))
+    nll_m = -mixture_log_prob(*last, batch.target_m.unsqueeze(-1)).sum()
+    values = len(OBSERVATIONS) * int(batch.mask.sum()) + int(batch.last.shape[0])
+    return nll_x, nll_m, values
+
+
+# --- devices, precision, processes -----------------------------------------------------------
+
+
+def resolve_device(device: str) -> torch.device:
+    """'cpu', 'cuda' or 'cuda:N'; a clear error when CUDA is asked for and absent."""
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device {device!r} asked for, but no CUDA device is available")
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device {device!r}: expected 'cpu' or 'cuda[:N]'")
+    return dev
+
+
+def cpu_has_native_bf16() -> bool:
+    """AMX or AVX512-BF16 (oneDNN would emulate bf16 elsewhere, slower than float32)."""
+    cpu = torch.cpu
+    checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+    found = [getattr(cpu, name) for name in checks if hasattr(cpu, name)]
+    if not found:  # older torch: fall back to oneDNN's own test
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return any(f() for f in found)
+
+
+def check_precision(precision: str, device: torch.device) -> None:
+    """bf16 only where the hardware computes it natively."""
+    if precision not in PRECISIONS:
+        raise ConfigError(f"precision {precision!r}; expected one of {PRECISIONS}")
+    if precision == "float32":
+        return
+    if device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        raise ConfigError(f"precision 'bf16' asked for, but {device} does not support bf16")
+    if device.type == "cpu" and not cpu_has_native_bf16():
+        raise ConfigError(
+            "precision 'bf16' asked for, but this CPU lacks native bf16 (AVX512-BF16 or AMX); "
+            "use --precision float32"
+        )
+
+
+def autocast(precision: str, device: torch.device) -> torch.autocast:
+    """The autocast context for a precision (disabled for float32)."""
+    return torch.autocast(
+        device.type, dtype=torch.bfloat16, enabled=precision == "bf16", cache_enabled=False
+    )
+
+
+@dataclass(frozen=True)
+class Dist:
+    """This process's place in a (possibly one-process) DDP group."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: torch.device) -> Dist:
+    """Join the torchrun group when WORLD_SIZE > 1 (gloo on CPU, NCCL on CUDA)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return Dist()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    return Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def _all_sum(values: list[float], d: Dist, device: torch.device) -> list[float]:
+    if d.world == 1:
+        return values
+    t = torch.tensor(values, dtype=torch.float64, device=device)
+    dist.all_reduce(t)
+    return t.tolist()
+
+
+# --- evaluation of the held-out NLL ----------------------------------------------------------
+
+
+@torch.no_grad()
+def evaluate_nll(
+    model: WorldModel,
+    seqs: Sequences,
+    batch_size: int,
+    device: torch.device,
+    precision: str = "float32",
+    d: Dist = Dist(),
+) -> dict[str, float]:
+    """Held-out NLL in nats per predicted value (and per x value, per filling's mass)."""
+    model.eval()
+    sums = [0.0, 0.0, 0.0, 0.0]  # nll_x, nll_m, x values, fillings
+    mine = np.arange(len(seqs))[d.rank :: d.world]
+    for i in range(0, len(mine), batch_size):
+        batch = seqs.batch(mine[i : i + batch_size]).to(device)
+        with autocast(precision, device):
+            mixture, _ = model(batch.inputs)
+        nll_x, nll_m, values = sequence_nll(mixture, batch)
+        n = batch.last.shape[0]
+        step = [nll_x.item(), nll_m.item(), values - n, n]
+        sums = [a + b for a, b in zip(sums, step, strict=True)]
+    nll_x, nll_m, n_x, n_m = _all_sum(sums, d, device)
+    model.train()
+    return {
+        "nll": (nll_x + nll_m) / (n_x + n_m),
+        "nll_x": nll_x / n_x,
+        "nll_m": nll_m / n_m,
+    }
+
+
+# --- training --------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainResult:
+    """What a call to `train` did."""
+
+    out: Path
+    """The run directory."""
+    epochs: int
+    """Epochs completed in total (this call and any it resumed)."""
+    best_nll: float
+    """Lowest held-out NLL [nats per predicted value]."""
+    finished: bool
+    """False when stopped by `max_batches` (resume to continue)."""
+    stopped_early: bool
+    """True when early stopping ended the run."""
+    samples_per_s: float
+    """Mean training throughput of this call (model steps of all ranks per second)."""
+
+
+def _config_diff(a: dict, b: dict) -> list[str]:
+    return [
+        f"{k}: {a.get(k)!r} != {b.get(k)!r}"
+        for k in sorted(set(a) | set(b))
+        if a.get(k) != b.get(k)
+    ]
+
+
+def prepare_data(
+    fills: pl.DataFrame, config: TrainConfig
+) -> tuple[pl.DataFrame, pl.DataFrame, Normalizer, dict]:
+    """Filter, split and fit the normaliser on the training split only; provenance for meta."""
+    report = None
+    if config.filter:
+        fills, report = filter_fills(fills)
+    train_df, test_df = split_fills(fills, config.test_fraction, config.seed, config.split_by)
+    normalizer = Normalizer.fit(train_df)
+    info = {
+        "data": fingerprint(fills),
+        "filter": dataclasses.asdict(report) if report else None,
+        "split": {
+            "by": config.split_by,
+            "train_fill_ids": sorted(train_df["fill_id"].unique().to_list()),
+            "test_fill_ids": sorted(test_df["fill_id"].unique().to_list()),
+        },
+    }
+    return train_df, test_df, normalizer, info
+
+
+def train(
+    fills: pl.DataFrame,
+    model_config: ModelConfig,
+    config: TrainConfig,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    device: str = "cpu",
+    max_batches: int | None = None,
+    source: str = "<fills>",
+    progress: bool = True,
+    log=print,
+    extra: dict | None = None,
+) -> TrainResult:
+    """Train a world model on a fills table into the run directory `out`.
+
+    `max_batches` stops after that many batches of this call, saving `last/` (for jobs with a
+    time limit; `resume=True` continues exactly where it stopped). `extra` goes into every
+    checkpoint's meta.json.
+    """
+    out = Path(out)
+    dev = resolve_device(device)
+    check_precision(config.precision, dev)
+    d = init_distributed(dev)
+    if d.world > 1 and dev.type == "cuda":
+        dev = torch.device("cuda", d.local_rank)
+        torch.cuda.set_device(dev)
+
+    train_df, test_df, normalizer, info = prepare_data(fills, config)
+    info["data"]["source"] = str(source)
+    info.update(extra or {})
+    if d.main and info["filter"]:
+        log(
+            f"filter (§5.1): kept {info['filter']['n_kept']} of {info['filter']['n_fills']} "
+            f"fillings (duration >= 15 s: {info['filter']['too_long']}, mass <= 6000 kg: "
+            f"{info['filter']['too_light']}, too short: {info['filter']['too_short']})"
+        )
+    train_seqs = Sequences(train_df, normalizer, keep_raw=False)
+    test_seqs = Sequences(test_df, normalizer, keep_raw=False)
+    if d.main:
+        log(
+            f"split by {config.split_by} (seed {config.seed}): {len(train_seqs)} training, "
+            f"{len(test_seqs)} held-out fillings; {train_seqs.n_steps} training steps"
+        )
+    if d.world > 1 and config.batch_size < d.world:
+        raise ConfigError(f"batch_size {config.batch_size} is smaller than {d.world} ranks")
+
+    torch.manual_seed(config.seed)
+    model = WorldModel(model_config).to(dev)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    loop = {"epoch": 0, "batch": 0, "step": 0, "best_nll": math.inf, "bad_epochs": 0}
+    history: list[dict] = []
+
+    last_dir, best_dir = out / LAST, out / BEST
+    if resume:
+        ckpt = load_checkpoint(last_dir, map_location=dev)
+        if ckpt.meta.get("data", {}).get("sha256") != info["data"]["sha256"]:
+            raise CheckpointError(
+                f"{last_dir}: trained on other data (sha256 {ckpt.meta.get('data')}) than "
+                f"{source} (sha256 {info['data']['sha256']}); resume only with the same data"
+            )
+        # A resumed run may stop later or earlier; everything else must match to be exact.
+        stops = {"max_epochs", "patience"}
+        saved_cfg = {k: v for k, v in ckpt.train_config.items() if k not in stops}
+        diff = _config_diff(
+            saved_cfg, {k: v for k, v in dataclasses.asdict(config).items() if k not in stops}
+        )
+        diff += _config_diff(dataclasses.asdict(ckpt.config), dataclasses.asdict(model_config))
+        if diff:
+            raise CheckpointError(f"{last_dir}: resumed with another config ({'; '.join(diff)})")
+        state = load_training_state(last_dir, map_location=str(dev))
+        model.load_state_dict(ckpt.model.state_dict())
+        optimizer.load_state_dict(state["optimizer"])
+        loop = {k: state["loop"][k] for k in loop}
+        history = list(ckpt.meta.get("history", []))
+        if d.main:
+            log(f"resumed from {last_dir} at epoch {loop['epoch']}, batch {loop['batch']}")
+    elif last_dir.exists() or best_dir.exists():
+        raise CheckpointError(
+            f"{out}: already holds a training run; pass --resume to continue it or choose "
+            "another --out"
+        )
+
+    if d.main:
+        for directory in (last_dir, best_dir):
+            remove_stale_temporaries(directory)
+    ddp_model = model
+    if d.world > 1:
+        ddp_model = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[dev.index] if dev.type == "cuda" else None
+        )
+
+    writer = None
+    if d.main:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out / "tensorboard"), purge_step=loop["step"])
+
+    def save(directory: Path, with_state: bool) -> None:
+        if not d.main:
+            return
+        json_loop = {
+            **loop,
+            "best_nll": loop["best_nll"] if math.isfinite(loop["best_nll"]) else None,
+        }
+        extra = {**info, "loop": json_loop, "history": history}
+        state = {"optimizer": optimizer.state_dict(), "loop": dict(loop)} if with_state else None
+        save_checkpoint(
+            directory, model, normalizer, config, extra, training_state=state, overwrite=True
+        )
+
+    done_batches, samples, t_start = 0, 0, time.perf_counter()
+    stopped_early = loop["bad_epochs"] >= config.patience
+    finished = stopped_early or loop["epoch"] >= config.max_epochs
+    model.train()
+    while not finished:
+        epoch = loop["epoch"]
+        batches = epoch_batches(len(train_seqs), config.batch_size, config.seed, epoch)
+        if d.world > 1:  # every rank needs at least one filling of each batch
+            batches = [b for b in batches if len(b) >= d.world]
+        bar = tqdm(
+            total=len(batches),
+            initial=loop["batch"],
+            desc=f"epoch {epoch + 1}/{config.max_epochs}",
+            disable=not (progress and d.main),
+            unit="batch",
+            dynamic_ncols=True,
+        )
+        while loop["batch"] < len(batches):
+            index = batches[loop["batch"]]
+            t0 = time.perf_counter()
+            batch = train_seqs.batch(index[d.rank :: d.world]).to(dev)
+            with autocast(config.precision, dev):
+                mixture, _ = ddp_model(batch.inputs)
+            nll_x, nll_m, values = sequence_nll(mixture, batch)
+            g_nll_x, g_nll_m, g_values, g_steps = _all_sum(
+                [nll_x.item(), nll_m.item(), values, float(batch.mask.sum())], d, dev
+            )
+            if not math.isfinite(g_nll_x + g_nll_m):
+                ids = train_seqs.fill_ids[index].tolist()
+                bar.close()
+                raise TrainingDiverged(
+                    f"loss became {g_nll_x + g_nll_m} at epoch {epoch + 1}, batch "
+                    f"{loop['batch'] + 1} (fill ids {ids}); the last good checkpoint in "
+                    f"{out} is kept. Check those fillings or lower the learning rate."
+                )
+            # Normalised by the global count; DDP averages over ranks, hence × world.
+            loss = (nll_x + config.mass_weight * nll_m) * (d.world / g_values)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            optimizer.step()
+            dt = time.perf_counter() - t0
+            loop["batch"] += 1
+            loop["step"] += 1
+            done_batches += 1
+            samples += int(g_steps)
+            nll = (g_nll_x + g_nll_m) / g_values
+            bar.set_postfix(nll=f"{nll:.3f}", samples_s=f"{g_steps / dt:,.0f}")
+            bar.update()
+            if writer is not None:
+                writer.add_scalar("train/nll", nll, loop["step"])
+                writer.add_scalar("train/samples_per_s", g_steps / dt, loop["step"])
+                writer.add_scalar("train/grad_norm", float(grad_norm), loop["step"])
+            every = config.checkpoint_every
+            if every and loop["step"] % every == 0 and loop["batch"] < len(batches):
+                save(last_dir, True)
+            if max_batches is not None and done_batches >= max_batches:
+                bar.close()
+                save(last_dir, True)
+                _close(writer, d)
+                return TrainResult(
+                    out, loop["epoch"], loop["best_nll"], False, False, _rate(samples, t_start)
+                )
+        bar.close()
+        held_out = evaluate_nll(model, test_seqs, config.batch_size, dev, config.precision, d)
+        loop["epoch"] += 1
+        loop["batch"] = 0
+        history.append({"epoch": loop["epoch"], "step": loop["step"], **held_out})
+        if writer is not None:
+            for k, v in held_out.items():
+                writer.add_scalar(f"test/{k}", v, loop["step"])
+        improved = held_out["nll"] < loop["best_nll"]
+        if improved:
+            loop["best_nll"], loop["bad_epochs"] = held_out["nll"], 0
+        else:
+            loop["bad_epochs"] += 1
+        if d.main:
+            log(
+                f"epoch {loop['epoch']}: held-out NLL {held_out['nll']:.4f} nats/value "
+                f"(x {held_out['nll_x']:.4f}, mass {held_out['nll_m']:.4f})"
+                + (" best" if improved else "")
+            )
+        if improved:
+            save(best_dir, False)
+        stopped_early = loop["bad_epochs"] >= config.patience
+        finished = stopped_early or loop["epoch"] >= config.max_epochs
+        save(last_dir, True)
+        if d.world > 1:
+            dist.barrier()
+    _close(writer, d)
+    return TrainResult(
+        out, loop["epoch"], loop["best_nll"], True, stopped_early, _rate(samples, t_start)
+    )
+
+
+def _rate(samples: int, t_start: float) -> float:
+    return samples / max(time.perf_counter() - t_start, 1e-9)
+
+
+def _close(writer, d: Dist) -> None:
+    if writer is not None:
+        writer.close()
+    if d.world > 1:
+        dist.barrier()

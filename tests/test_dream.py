@@ -1,0 +1,462 @@
+"""The dream environment (§4.3.2): DreamEnv, BatchedDreamEnv, priming, ends, bad input.
+
+Two world models are used, both real `WorldModel`s: an untrained one (random weights) and a
+"ramp" whose weights are set by hand so that its dream has known dynamics — θ_tilt rises at a
+rate set by u_tilt and the predicted mass grows with u_throttle — so exits, time limits,
+rewards and learning can be checked against numbers worked out by hand.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import polars as pl
+import pytest
+import torch
+
+from dreamfill.dataset import Normalizer
+from dreamfill.dream import TABLE1, BatchedDreamEnv, DreamEnv, DreamError, sample_mixture
+from dreamfill.dream.core import K_MAX
+from dreamfill.errors import CheckpointError, ConfigError, LogError
+from dreamfill.signals import ACTIONS, DT, OBSERVATIONS, THETA_TILT_EXIT, W1
+from dreamfill.worldmodel.checkpoint import save_checkpoint
+from dreamfill.worldmodel.model import N_TARGETS, Mixture, ModelConfig, WorldModel
+
+torch.set_num_threads(1)
+
+TILT = OBSERVATIONS.index("theta_tilt")
+
+
+def synthetic_fills(n: int = 12, seed: int = 0) -> pl.DataFrame:
+    """A fills table of n short fillings with plausible signals, 3 piles, 2 materials."""
+    rng = np.random.default_rng(seed)
+    frames = []
+    for i in range(n):
+        length = int(rng.integers(40, 120))
+        ramp = np.linspace(0.0, 1.0, length)
+        cols = {
+            "fill_id": np.full(length, 100 + i),
+            "t": np.arange(length) * DT,
+            "theta_tilt": -5 + 45 * ramp + rng.normal(0, 1, length),
+            "theta_lift": 2 + 20 * ramp + rng.normal(0, 1, length),
+            "f_tilt": rng.normal(100, 40, length),
+            "f_lift": rng.normal(300, 80, length),
+            "v": rng.normal(0.8, 0.3, length),
+            "tau_pull": rng.normal(120, 30, length),
+            "u_tilt": rng.uniform(-1, 1, length),
+            "u_lift": rng.uniform(-1, 1, length),
+            "u_throttle": rng.uniform(0, 1, length),
+        }
+        cols = {
+            k: (v.astype(np.float32) if k in OBSERVATIONS + ACTIONS else v) for k, v in cols.items()
+        }
+        cols |= {
+            "mass": np.full(length, rng.uniform(6000, 12000)),
+            "duration": np.full(length, length * DT),
+            "machine": ["L576"] * length,
+            "operator": ["op1"] * length,
+            "site": ["site1"] * length,
+            "material": ["gravel" if i % 2 else "sand"] * length,
+            "pile": [f"pile{i % 3}"] * length,
+        }
+        frames.append(pl.DataFrame(cols))
+    return pl.concat(frames)
+
+
+@pytest.fixture(scope="module")
+def fills() -> pl.DataFrame:
+    return synthetic_fills()
+
+
+@pytest.fixture(scope="module")
+def norm(fills) -> Normalizer:
+    return Normalizer.fit(fills)
+
+
+def random_model(hidden: int = 16, seed: int = 0) -> WorldModel:
+    torch.manual_seed(seed)
+    return WorldModel(ModelConfig(hidden_size=hidden, n_mixtures=3)).eval()
+
+
+def ramp_model(norm: Normalizer, hidden: int = 8) -> WorldModel:
+    """LSTM unit 0 integrates u_tilt (θ_tilt = exit angle when h0 = 0.5), unit 1 u_throttle
+    (normalised mass −1 + 2·h1); both with forget and input gates held open."""
+    model = WorldModel(ModelConfig(hidden_size=hidden, n_mixtures=2))
+    h, m, k = hidden, 2, N_TARGETS
+    with torch.no_grad():
+        for p in model.parameters():
+            p.zero_()
+        lstm = model.lstm
+        for unit in (0, 1):
+            for gate in (0, 1, 3):  # i, f, o open
+                lstm.bias_ih_l0[gate * h + unit] = 12.0
+        u_tilt, u_throttle = 6 + ACTIONS.index("u_tilt"), 6 + ACTIONS.index("u_throttle")
+        lstm.bias_ih_l0[2 * h + 0] = 5e-4  # g0 = tanh(5e-4 + 6e-4·u_tilt_n)
+        lstm.weight_ih_l0[2 * h + 0, u_tilt] = 6e-4
+        lstm.weight_ih_l0[2 * h + 1, u_throttle] = 2e-3  # g1 = tanh(2e-3·u_throttle_n)
+        x_exit = (THETA_TILT_EXIT - norm.obs_mean[TILT]) / norm.obs_std[TILT]
+        for comp in range(m):
+            mu = m + comp * k
+            model.head.weight[mu + TILT, 0] = x_exit / 0.5
+            model.head.weight[mu + N_TARGETS - 1, 1] = 2.0
+            model.head.bias[mu + N_TARGETS - 1] = -1.0
+            model.head.bias[m + m * k + comp * k : m + m * k + (comp + 1) * k] = -3.0
+    return model.eval()
+
+
+def decoded_tilt(norm: Normalizer, z: np.ndarray) -> float:
+    return float(z[TILT]) * norm.obs_std[TILT] + norm.obs_mean[TILT]
+
+
+# --- the model step, priming and sampling ------------------------------------------------
+
+
+def test_dream_step_is_the_world_models_step(fills, norm):
+    """One dream step = WorldModel.step on normalizer.inputs(decode_obs(x̂), a, t) (κ = 0)."""
+    model = random_model()
+    env = DreamEnv(model, fills, kappa=0.0, normalizer=norm, seed=1)
+    z, _ = env.reset()
+    d = env.dreamer
+    dream = env._dream
+    a = torch.tensor([[0.3, -0.2, 0.7]])
+    new, _, _ = d.act(dream, a, None, steps=1)
+    t = dream.k.to(torch.float32) * DT
+    inputs = norm.inputs(norm.decode_obs(dream.x), a, t)
+    mix, (h, c) = model.step(inputs, (dream.h[None], dream.c[None]))
+    y = sample_mixture(mix, 0.0, None, None)
+    assert torch.allclose(new.h, h[0], atol=1e-6)
+    assert torch.allclose(new.c, c[0], atol=1e-6)
+    assert torch.allclose(new.x, y[:, :6], atol=1e-5)
+    assert int(new.k[0]) == int(dream.k[0]) + 1
+
+
+def test_priming_reads_the_first_ten_percent_from_t0(fills, norm):
+    model = random_model()
+    env = DreamEnv(model, fills, kappa=0.0, normalizer=norm)
+    fill_id = 105
+    z, info = env.reset(options={"fill_id": fill_id})
+    rows = fills.filter(pl.col("fill_id") == fill_id).sort("t")
+    p = max(1, rows.height // 10)
+    obs = torch.tensor(rows.select(OBSERVATIONS).to_numpy()[:p], dtype=torch.float32)
+    act = torch.tensor(rows.select(ACTIONS).to_numpy()[:p], dtype=torch.float32)
+    t = torch.tensor(rows["t"].to_numpy()[:p], dtype=torch.float32)
+    state = model.initial_state(1)
+    with torch.no_grad():
+        for inp in norm.inputs(obs, act, t):
+            mix, state = model.step(inp[None], state)
+    h, c = z[6 : 6 + 16], z[6 + 16 :]
+    assert np.allclose(h, state[0][0, 0].numpy(), atol=1e-5)
+    assert np.allclose(c, state[1][0, 0].numpy(), atol=1e-5)
+    # κ = 0: x̂ is the mean of the most probable component of the last priming prediction.
+    assert np.allclose(z[:6], sample_mixture(mix, 0.0, None, None)[0, :6].numpy(), atol=1e-5)
+    assert info["fill_id"] == fill_id and info["pile"] == "pile2"
+    assert info["loading_time"] == pytest.approx(p * DT)
+
+
+def test_sample_mixture_follows_temperature():
+    """Component frequencies softmax(π/κ), spread σ·√κ."""
+    gen = torch.Generator().manual_seed(0)
+    n, kappa = 40_000, 1.1
+    pi = torch.tensor([[0.0, 1.0, -1.0]]).expand(n, 3)
+    mu = torch.tensor([[-10.0], [0.0], [10.0]]).expand(n, 3, 1)
+    log_sigma = torch.full((n, 3, 1), np.log(0.5))
+    u, eps = torch.rand(n, 1, generator=gen), torch.randn(n, 1, generator=gen)
+    y = sample_mixture(Mixture(pi, mu, log_sigma), kappa, u, eps)[:, 0]
+    freq = torch.stack([(y < -5).float().mean(), (y.abs() < 5).float().mean()])
+    expected = torch.softmax(torch.tensor([0.0, 1.0, -1.0]) / kappa, 0)[:2]
+    assert torch.allclose(freq, expected, atol=0.01)
+    assert float(y[y.abs() < 5].std()) == pytest.approx(0.5 * np.sqrt(kappa), rel=0.03)
+    y0 = sample_mixture(Mixture(pi, mu, log_sigma), 0.0, None, None)
+    assert torch.all(y0 == 0.0)
+
+
+# --- ends and rewards --------------------------------------------------------------------
+
+
+def test_exit_tilt_terminates_with_the_mass_reward(fills, norm):
+    env = DreamEnv(ramp_model(norm), fills, kappa=0.0, normalizer=norm, seed=0)
+    z, info = env.reset()
+    tilts, steps = [decoded_tilt(norm, z)], 0
+    while True:
+        z, r, terminated, truncated, info = env.step(np.array([1.0, 0.0, 1.0]))
+        tilts.append(decoded_tilt(norm, z))
+        steps += 1
+        if terminated or truncated:
+            break
+    assert terminated and not truncated
+    assert tilts[-1] >= THETA_TILT_EXIT > tilts[-2]
+    # By hand: g0 ≈ 5e-4 + 6e-4·u_n per 15 ms, exit at h0 = tanh(c0) = 0.5, c0 ≈ 0.549.
+    u_n = (1.0 - norm.act_mean[0]) / norm.act_std[0]
+    expected_k = np.arctanh(0.5) / np.tanh(5e-4 + 6e-4 * u_n)
+    assert info["loading_time"] / DT == pytest.approx(expected_k, rel=0.05)
+    assert r == pytest.approx(min(info["predicted_mass"] / W1, 1.0))
+    assert info["predicted_mass"] > norm.mass_mean  # full throttle fills the bucket
+    assert steps < 40
+
+
+def test_time_limit_truncates_at_22_5_s_or_fails(fills, norm):
+    for time_limit in ("truncate", "fail"):
+        env = DreamEnv(ramp_model(norm), fills, 0.0, normalizer=norm, seed=0, time_limit=time_limit)
+        env.reset()
+        for _ in range(200):
+            _, r, terminated, truncated, info = env.step(np.array([-1.0, 0.0, 0.5]))
+            if terminated or truncated:
+                break
+        assert info["loading_time"] == pytest.approx(K_MAX * DT) == pytest.approx(22.5)
+        assert r == 0.0
+        assert (terminated, truncated) == (
+            (False, True) if time_limit == "truncate" else (True, False)
+        )
+
+
+# --- the batched dream -------------------------------------------------------------------
+
+
+def test_batched_equals_single_dreams_at_kappa_zero(fills, norm):
+    """Same priming (seeds s + i), κ = 0: same observations, terminations, rewards, resets."""
+    n, seed, steps = 5, 7, 70
+    model = ramp_model(norm)
+    batched = BatchedDreamEnv(n, model, fills, kappa=0.0, normalizer=norm, seed=seed)
+    singles = [DreamEnv(model, fills, kappa=0.0, normalizer=norm, seed=seed + i) for i in range(n)]
+    obs = batched.reset()
+    single_obs = np.stack([env.reset()[0] for env in singles])
+    assert np.abs(obs - single_obs).max() < 1e-5
+    rng = np.random.default_rng(0)
+    n_done = 0
+    for _ in range(steps):
+        actions = np.c_[rng.uniform(0.4, 1, n), rng.uniform(-1, 1, n), rng.uniform(0, 1, n)]
+        obs, rewards, dones, infos = batched.step(actions.astype(np.float32))
+        for i, env in enumerate(singles):
+            z, r, terminated, truncated, info = env.step(actions[i])
+            assert dones[i] == (terminated or truncated)
+            assert rewards[i] == pytest.approx(r, abs=1e-5)
+            assert infos[i]["fill_id"] == info["fill_id"]
+            if dones[i]:
+                assert np.abs(infos[i]["terminal_observation"] - z).max() < 1e-5
+                assert infos[i]["TimeLimit.truncated"] == truncated
+                z, _ = env.reset()
+                n_done += 1
+            assert np.abs(obs[i] - z).max() < 1e-5
+    assert n_done >= n  # every dream ended at least once, and was re-primed
+
+
+def test_batched_seeding_and_vecenv_attributes(fills, norm):
+    model = random_model()
+
+    def rollout(seed):
+        env = BatchedDreamEnv(3, model, fills, normalizer=norm, seed=seed)
+        out = [env.reset()]
+        for _ in range(5):
+            out.append(env.step(np.tile([0.5, 0.5, 0.5], (3, 1)))[0])
+        return np.stack(out)
+
+    assert np.array_equal(rollout(11), rollout(11))
+    assert not np.allclose(rollout(11), rollout(12))
+    env = BatchedDreamEnv(3, model, fills, normalizer=norm, seed=0)
+    assert env.get_attr("render_mode") == [None, None, None]
+    assert env.get_attr("kappa", indices=[0, 2]) == [TABLE1.tau, TABLE1.tau]
+    assert env.has_attr("w1") and not env.has_attr("no_such_thing")
+    env.set_attr("w1", 5000.0)
+    assert env.get_attr("w1") == [5000.0] * 3
+    with pytest.raises(ConfigError, match="shared"):
+        env.set_attr("w1", 1.0, indices=[1])
+    assert env.env_method("get_attr", "w1", indices=[1]) == [[5000.0] * 3]
+    assert env.env_is_wrapped(object) == [False] * 3
+    assert env.seed(5) == [5, 6, 7]
+
+
+def test_checkers_and_sb3_wrappers(fills, norm):
+    from gymnasium.utils.env_checker import check_env as gym_check
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+    from stable_baselines3.common.vec_env import VecCheckNan, VecMonitor
+
+    env = DreamEnv(random_model(), fills, normalizer=norm, seed=0)
+    with warnings.catch_warnings():
+        # The commands' own ranges ([0, 1] throttle) are kept; SB3 merely recommends [-1, 1].
+        warnings.filterwarnings("ignore", message=".*symmetric and normalized Box action")
+        warnings.filterwarnings("ignore", message=".*alternative render modes")
+        gym_check(env)
+        sb3_check(env)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        venv = VecCheckNan(
+            VecMonitor(BatchedDreamEnv(4, random_model(), fills, normalizer=norm, seed=0)),
+            raise_exception=True,
+        )
+        venv.reset()
+        episodes = 0
+        for _ in range(10):
+            _, _, dones, infos = venv.step(np.tile([1.0, 0.0, 1.0], (4, 1)).astype(np.float32))
+            episodes += sum("episode" in info for info in infos)
+    assert episodes > 0  # VecMonitor saw finished dreams
+
+
+def test_ppo_learns_in_the_dream(fills, norm):
+    """A tiny real PPO run: the deterministic policy's mean reward at κ = 0 improves."""
+    from stable_baselines3 import PPO
+
+    model = ramp_model(norm)
+    env = BatchedDreamEnv(8, model, fills, kappa=TABLE1.tau, normalizer=norm, seed=0)
+    ppo = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=64,
+        batch_size=128,
+        n_epochs=4,
+        learning_rate=1e-3,
+        gamma=TABLE1.gamma,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [64]},
+    )
+
+    def score() -> float:
+        test = BatchedDreamEnv(8, model, fills, kappa=0.0, normalizer=norm, seed=123)
+        obs, total, done = test.reset(), np.zeros(8), np.zeros(8, dtype=bool)
+        for _ in range(120):
+            action, _ = ppo.predict(obs, deterministic=True)
+            obs, r, d, _ = test.step(action)
+            total += np.where(done, 0.0, r)
+            done |= d
+        return float(total.mean())
+
+    before = score()
+    ppo.learn(total_timesteps=4096)
+    after = score()
+    assert after > before + 0.05, (before, after)
+
+
+# --- precision ---------------------------------------------------------------------------
+
+
+def test_bfloat16_dream_stays_close_to_float32(fills, norm):
+    model = random_model(hidden=32)
+    out = {}
+    for precision in ("float32", "bfloat16"):
+        env = DreamEnv(model, fills, kappa=0.0, normalizer=norm, seed=3, precision=precision)
+        z, _ = env.reset()
+        for _ in range(3):
+            z, *_ = env.step(np.array([0.2, 0.1, 0.5]))
+        out[precision] = z
+    diff = np.abs(out["float32"] - out["bfloat16"]).max()
+    assert 0 < diff < 0.05
+
+
+# --- bad input ---------------------------------------------------------------------------
+
+
+def test_bad_arguments_are_clear_errors(fills, norm):
+    model = random_model()
+    with pytest.raises(ConfigError, match="kappa"):
+        DreamEnv(model, fills, kappa=-0.1, normalizer=norm)
+    with pytest.raises(ConfigError, match="normalizer"):
+        DreamEnv(model, fills)
+    with pytest.raises(ConfigError, match=r"pile.*pile0"):
+        DreamEnv(model, fills, normalizer=norm, pile="no-such-pile")
+    env = BatchedDreamEnv(2, model, fills, normalizer=norm, pile=["pile1"], material="gravel")
+    env.reset()
+    assert {info["pile"] for info in env.reset_infos} == {"pile1"}
+    with pytest.raises(DreamError, match="u_lift"):
+        env.step(np.array([[0.0, np.nan, 0.5], [0.0, 0.0, 0.5]]))
+    with pytest.raises(DreamError, match="shape"):
+        env.step(np.zeros((3, 3)))
+
+
+def test_data_that_disagrees_with_the_model(fills, norm, tmp_path):
+    model = random_model()
+    in_newton = fills.with_columns(pl.col("f_lift") * 1000.0)
+    with pytest.raises(LogError, match="'f_lift'"):
+        DreamEnv(model, in_newton, normalizer=norm)
+    late = fills.with_columns(pl.col("t") + 1.0)
+    with pytest.raises(LogError, match="t = 0"):
+        DreamEnv(model, late, normalizer=norm)
+    with pytest.raises(LogError, match="tau_pull"):
+        DreamEnv(model, fills.drop("tau_pull"), normalizer=norm)
+    broken = tmp_path / "fills.parquet"
+    broken.write_bytes(b"not parquet")
+    with pytest.raises(LogError, match="fills.parquet"):
+        DreamEnv(model, broken, normalizer=norm)
+
+
+def test_checkpoint_directory_and_bad_checkpoints(fills, norm, tmp_path):
+    model = random_model()
+    ckpt = save_checkpoint(tmp_path / "wm", model, norm, {"note": "test"})
+    path = tmp_path / "fills.parquet"
+    fills.write_parquet(path)
+    env = DreamEnv(ckpt, path, kappa=0.0, device="cpu", seed=2)
+    ref = DreamEnv(model, fills, kappa=0.0, normalizer=norm, seed=2)
+    assert np.allclose(env.reset()[0], ref.reset()[0], atol=1e-6)
+    meta_path = ckpt / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    meta["signals"][0]["unit"] = "rad"  # a model of theta_tilt in radians
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="theta_tilt"):
+        DreamEnv(ckpt, path)
+    short = Normalizer(**{**norm.to_dict(), "obs_mean": norm.obs_mean[:5]})
+    with pytest.raises(CheckpointError, match="obs_mean"):
+        DreamEnv(model, fills, normalizer=short)
+
+
+def test_a_dream_that_diverges_raises(fills, norm):
+    model = random_model()
+    with torch.no_grad():
+        model.head.bias[5] = float("inf")  # a μ becomes inf
+    env = DreamEnv(model, fills, kappa=0.0, normalizer=norm, seed=0)
+    with pytest.raises(DreamError, match="NaN or inf"):
+        env.reset()
+
+
+def test_batched_time_limit_infos(fills, norm):
+    """Batched: the 22.5 s limit is `TimeLimit.truncated` (bootstrapped) or a failed filling."""
+    for time_limit in ("truncate", "fail"):
+        env = BatchedDreamEnv(
+            2, ramp_model(norm), fills, 0.0, normalizer=norm, seed=0, time_limit=time_limit
+        )
+        env.reset()
+        for _ in range(120):
+            _, rewards, dones, infos = env.step(np.tile([-1.0, 0.0, 0.5], (2, 1)))
+            if dones.any():
+                break
+        assert dones.all() and np.all(rewards == 0.0)
+        assert all(info["loading_time"] == pytest.approx(22.5) for info in infos)
+        assert [info["TimeLimit.truncated"] for info in infos] == [time_limit == "truncate"] * 2
+        assert env.get_attr("time_limit") == [time_limit] * 2
+
+
+def test_table1_drives_sb3_ppo(fills, norm):
+    from stable_baselines3 import PPO
+
+    env = BatchedDreamEnv(2, random_model(), fills, normalizer=norm, seed=0)
+    ppo = PPO("MlpPolicy", env, device="cpu", **TABLE1.ppo_kwargs())
+    assert (ppo.gamma, ppo.gae_lambda, ppo.n_steps, ppo.n_epochs) == (0.99, 0.95, 512, 10)
+    assert (ppo.batch_size, ppo.ent_coef, ppo.vf_coef, ppo.max_grad_norm) == (64, 0.01, 0.5, 0.5)
+    assert ppo.learning_rate == 1e-5 and ppo.clip_range(1.0) == 0.2
+    assert env.kappa == TABLE1.tau == 1.1 and env.w1 == TABLE1.w1 == W1 == 10_000.0
+
+
+@pytest.mark.slow
+def test_compiled_dream_equals_eager(fills, norm):
+    """torch.compile of the head and sampling changes no number (slow: it compiles)."""
+    out = []
+    for compile in (False, True):
+        env = BatchedDreamEnv(
+            3, random_model(hidden=32), fills, normalizer=norm, seed=4, compile=compile
+        )
+        obs = [env.reset()]
+        for _ in range(4):
+            obs.append(env.step(np.tile([0.3, 0.1, 0.6], (3, 1)))[0])
+        out.append(np.stack(obs))
+    assert np.abs(out[0] - out[1]).max() < 1e-5
+    # The fused C++ cell itself, float32 and bfloat16 gates, against the eager equations.
+    from dreamfill.dream.core import lstm_gates
+    from dreamfill.dream.kernels import fused_lstm_cell
+
+    gen = torch.Generator().manual_seed(0)
+    gates, c = 3 * torch.randn(64, 4 * 32, generator=gen), 3 * torch.randn(64, 32, generator=gen)
+    for g in (gates, gates.bfloat16()):
+        h_ref, h = torch.empty(64, 32), torch.empty(64, 32)
+        c_ref = lstm_gates(g.float().clone(), c, h_ref)  # it works in place
+        c_new = fused_lstm_cell()(g, c, h)
+        assert torch.allclose(c_new, c_ref, atol=5e-6) and torch.allclose(h, h_ref, atol=2e-6)

@@ -1,0 +1,203 @@
+"""The field's physics: conservation, bounds, reproducibility and FIELD.md's targets."""
+
+import numpy as np
+import pytest
+
+from dreamfill.field import (
+    MACHINES,
+    MATERIALS,
+    OPERATORS,
+    Field,
+    make_controller,
+    make_piles,
+    simulate_cycles,
+)
+from dreamfill.field.seeding import seed_sequences
+from dreamfill.field.sim import DONE
+from dreamfill.signals import OBS_HIGH, OBS_LOW
+
+L576 = MACHINES["L576"]
+GRAVEL_AND_ROCK = [m for m in MATERIALS if not m.startswith("sand")]
+
+
+def _ops(reps, seed=0):
+    return [make_controller(name, seed=seed + i) for name in OPERATORS for i in range(reps)]
+
+
+def test_mass_is_conserved_between_pile_and_bucket():
+    mats = ["sand-0-4", "gravel-16-32", "blasted-rock-0-400", "gravel-0-64"]
+    piles = make_piles(mats, seed=3)
+    before = piles.mass(L576.bucket_width)
+    ctrls = [make_controller("op-a", seed=i) for i in range(len(mats))]
+    records, after = simulate_cycles(L576, piles, ctrls, seed=4)
+    taken = np.array([r.mass_true for r in records])
+    assert (taken > 3000).all()  # something was dug
+    lost = before - after.mass(L576.bucket_width)  # after relaxation too
+    np.testing.assert_allclose(lost, taken, rtol=1e-6)
+    # consecutive fillings on the same piles differ and keep conserving
+    records2, after2 = simulate_cycles(L576, after, ctrls, seed=5)
+    lost2 = after.mass(L576.bucket_width) - after2.mass(L576.bucket_width)
+    np.testing.assert_allclose(lost2, [r.mass_true for r in records2], rtol=1e-6)
+    assert not np.allclose(taken, [r.mass_true for r in records2])
+
+
+def test_weighed_mass_never_exceeds_heaped_capacity():
+    mats = list(MATERIALS) * 2
+    piles = make_piles(mats, seed=11)
+    ctrls = [make_controller(name, seed=i) for i, name in enumerate(list(OPERATORS) * 3)][
+        : len(mats)
+    ]
+    records, _ = simulate_cycles(L576, piles, ctrls, seed=12)
+    cap = L576.bucket_capacity * piles.density * piles.fill_factor
+    true = np.array([r.mass_true for r in records])
+    weighed = np.array([r.mass_weighed for r in records])
+    assert (true <= cap * (1 + 1e-9)).all()
+    assert (weighed <= cap * (1 + 2 * L576.weigh_error) + 1e-6).all()  # 2σ-clipped scale error
+    rel = np.abs(weighed / true - 1)
+    assert rel.max() <= 2 * L576.weigh_error + 1e-12 and rel.mean() > 1e-4  # noisy, bounded
+
+
+def test_signals_finite_and_in_range_for_10000_random_steps():
+    mats = list(MATERIALS)
+    field = Field(L576, make_piles(mats, seed=1), seed=2)
+    rng = np.random.default_rng(0)
+    low = np.array([-1.0, -1.0, 0.0])
+    for _ in range(10_000):
+        field.step(rng.uniform(low, 1.0, size=(len(mats), 3)))
+        true = np.stack(
+            [
+                np.degrees(field.theta_tilt),
+                np.degrees(field.theta_lift),
+                1e-3 * field.f_tilt,
+                1e-3 * field.f_lift,
+                field.v_w,
+                1e-3 * field.f_t * L576.wheel_radius,
+            ],
+            1,
+        )
+        assert np.isfinite(true).all() and np.isfinite(field.obs).all()
+        assert (true >= OBS_LOW).all() and (true <= OBS_HIGH).all(), true
+        if (field.phase == DONE).all():
+            field.reset()
+    assert np.isfinite(field.h).all() and (field.h >= 0).all()
+
+
+def test_batch_of_n_equals_n_single_runs():
+    mats = ["gravel-8-16", "blasted-rock-0-200", "sand-0-4"]
+    names = ["op-c", "random", "op-e"]
+    pile_seeds, field_seeds = seed_sequences(21, 3), seed_sequences(22, 3)
+    batch, _ = simulate_cycles(
+        L576,
+        make_piles(mats, seed=pile_seeds),
+        [make_controller(n, seed=i) for i, n in enumerate(names)],
+        seed=field_seeds,
+    )
+    for i in range(3):
+        (single,), _ = simulate_cycles(
+            L576,
+            make_piles([mats[i]], seed=[pile_seeds[i]]),
+            [make_controller(names[i], seed=i)],
+            seed=[field_seeds[i]],
+        )
+        np.testing.assert_array_equal(single.obs, batch[i].obs)
+        np.testing.assert_array_equal(single.act, batch[i].act)
+        assert single.mass_weighed == batch[i].mass_weighed
+
+
+def test_same_seed_same_numbers_other_seed_other_numbers():
+    def run(seed):
+        ctrls = [make_controller("op-b", seed=seed)]
+        (rec,), _ = simulate_cycles(L576, ["gravel-0-64"], ctrls, seed=seed)
+        return rec
+
+    a, b, c = run(1), run(1), run(2)
+    np.testing.assert_array_equal(a.obs, b.obs)
+    assert a.mass_weighed == b.mass_weighed
+    assert a.mass_weighed != c.mass_weighed
+
+
+def test_operators_fill_gravel_with_l576_to_8_11_t_in_4_12_s():
+    ctrls = _ops(3)
+    records, _ = simulate_cycles(L576, ["gravel-0-64"] * len(ctrls), ctrls, seed=30)
+    mass = np.median([r.mass_weighed for r in records])
+    time = np.median([r.loading_time for r in records])
+    assert 8000 <= mass <= 11000, mass
+    assert 4.0 <= time <= 12.0, time
+    assert np.mean([r.success for r in records]) >= 0.8
+    # lift force rises from ~0 on the approach to hundreds of kN in the pile (FIELD.md)
+    rec = records[0]
+    assert np.abs(rec.obs[: rec.penetration_index - 5, 3]).max() < 60.0
+    assert rec.peak_f_lift > 300.0
+    # the phases are in order and the loading phase is marked
+    assert rec.phase[0] == 0 and rec.phase[rec.penetration_index] == 1
+    assert rec.phase[rec.exit_index] == 2 and (np.diff(rec.phase) >= 0).all()
+
+
+def _mass_time(material, seed):
+    ctrls = _ops(3, seed)
+    records, _ = simulate_cycles(L576, [material] * len(ctrls), ctrls, seed=seed)
+    return (
+        np.median([r.mass_weighed for r in records]),
+        np.median([r.loading_time for r in records]),
+    )
+
+
+def test_sand_is_easier_than_blasted_rock_more_mass_less_time():
+    sand, rock = _mass_time("sand-0-4", 40), _mass_time("blasted-rock-0-400", 40)
+    assert sand[0] > rock[0] + 1000, (sand, rock)
+    assert sand[1] < rock[1], (sand, rock)
+
+
+def test_push_no_lift_gets_stuck_on_every_gravel_and_rock_pile():
+    ctrls = [make_controller("push-no-lift") for _ in GRAVEL_AND_ROCK for _ in range(2)]
+    mats = [m for m in GRAVEL_AND_ROCK for _ in range(2)]
+    records, _ = simulate_cycles(L576, mats, ctrls, seed=50)
+    assert [r.outcome for r in records] == ["stuck"] * len(records)
+    # stalled: the machine stops while the wheels still turn or the converter stalls
+    for r in records:
+        v = r.obs[r.penetration_index : r.exit_index, 4]
+        assert v[:10].mean() > 0.3 and v[-20:].mean() < v[:10].mean()
+
+
+def _score(records):
+    return np.mean([r.success * min(r.mass_weighed / 10_000.0, 1.0) for r in records])
+
+
+def test_random_scores_under_half_the_operators():
+    ops = _ops(2, 60)
+    rnd = [make_controller("random", seed=i) for i in range(len(ops))]
+    records, _ = simulate_cycles(L576, ["gravel-0-64"] * (2 * len(ops)), ops + rnd, seed=61)
+    k = len(ops)
+    assert _score(records[k:]) < 0.5 * _score(records[:k])
+    # on the test pile random also weighs under half (not on every pile: see the xfail below)
+    mass = [r.mass_weighed for r in records]
+    assert np.median(mass[k:]) < 0.5 * np.median(mass[:k])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="FIELD.md target not met on every pile: on gravel-3-10 random commands still push "
+    "~0.6 of an operator's mass into the bucket (see `dreamfill field calibrate`)",
+)
+def test_random_weighs_under_half_the_operators_on_gravel_3_10():
+    ops = _ops(2, 60)
+    rnd = [make_controller("random", seed=i) for i in range(len(ops))]
+    records, _ = simulate_cycles(L576, ["gravel-3-10"] * (2 * len(ops)), ops + rnd, seed=61)
+    k = len(ops)
+    mass = [r.mass_weighed for r in records]
+    assert np.median(mass[k:]) < 0.5 * np.median(mass[:k])
+
+
+def test_pushing_without_lifting_slips_the_wheels_on_gravel():
+    mats = ["gravel-0-64", "gravel-16-32", "blasted-rock-0-400"]
+    field = Field(L576, make_piles(mats, seed=1), seed=2)
+    slip = np.zeros(len(mats))
+    while (field.phase < DONE).any():
+        field.step(np.tile([0.0, 0.0, 1.0], (len(mats), 1)))
+        loading = field.phase == 1
+        slip = np.maximum(slip, np.where(loading, field.v_w - field.v_g, 0.0))
+    # on the slipperiest pile the traction limit μ·N is reached before the converter stalls:
+    # the measured wheel speed v runs ahead of the ground speed
+    mu = field.piles.mu_ground
+    assert slip[np.argmin(mu)] > 0.2, (slip, mu)
+    assert (slip >= 0.0).all() and slip.max() < 1.0

@@ -1,0 +1,129 @@
+"""Simulated worksite logs, labelled blind and scored against their ground truth side file."""
+
+import json
+
+import numpy as np
+import polars as pl
+import pytest
+
+from dreamfill.errors import UserError
+from dreamfill.logs.fills import read_fills
+from dreamfill.logs.label import label_log, read_pile_records, score_labels
+from dreamfill.logs.log import read_log
+from dreamfill.logs.worksite import FillsConfig, WorksiteConfig, simulate_fills, simulate_worksite
+
+# Logger gaps are part of a worksite log; the gap warning is tested in test_logs.py.
+pytestmark = pytest.mark.filterwarnings("ignore::dreamfill.logs.log.LogGapWarning")
+SMALL = dict(
+    visits_per_batch=4,
+    visit_fillings=(4, 7),
+    idle_prob=0.3,
+    idle_time=(10.0, 40.0),
+    logger_off_prob=0.5,
+)
+
+
+@pytest.fixture(scope="module")
+def worksite(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ws")
+    config = WorksiteConfig(site="1", machine="L576", hours=0.4, seed=7, day_hours=0.25, **SMALL)
+    info = simulate_worksite(config, out, progress=False)
+    return out, info
+
+
+def test_worksite_files_and_truth(worksite):
+    out, info = worksite
+    assert len(info["logs"]) == 2  # 0.4 h in days of 0.25 h
+    assert info["fillings"] >= 20
+    assert info["gaps"] >= 1  # the logger was off at least once
+    for name in info["logs"]:
+        log = read_log(out / "logs" / f"{name}.parquet")
+        truth = pl.read_parquet(out / "truth" / f"{name}.parquet")
+        data = log.data
+        assert set(data["site"].unique()) == {"site-1"}
+        assert set(data["operator"].unique()) <= {"op-a", "op-b", "op-c"}
+        # the filling rows the truth names are loading samples: penetration force, exit angle
+        rows = data.with_row_index("row")
+        start = rows.filter(pl.col("row").is_in(truth["row_start"].to_list()))
+        assert (start["f_lift"] > 60.0).all() and (start["theta_lift"] < 12).all()
+        end = rows.filter(pl.col("row").is_in(truth["row_end"].to_list()))
+        filled = truth["outcome"].to_numpy() == "filled"
+        assert (end["theta_tilt"].to_numpy()[filled] >= 40.0).all()
+        # the weighing system reports each filling's weighed mass at some point
+        readings = set(np.round(data.filter(pl.col("m_scale_valid"))["m_scale"].to_numpy(), 0))
+        assert set(np.round(truth["mass_weighed"].to_numpy().astype(np.float32), 0)) <= readings
+    meta = json.loads((out / "worksite-site-1-L576.json").read_text())
+    assert meta["config"]["seed"] == 7
+
+
+def test_labelling_accuracy_against_truth(worksite):
+    """Issue targets: precision and recall ≥ 0.98, median boundary error ≤ 2 samples, mass on
+    the right filling ≥ 99 %."""
+    out, info = worksite
+    piles = read_pile_records(out / "piles-site-1-L576.parquet")
+    scores = []
+    for name in info["logs"]:
+        events = pl.concat([e for e, _ in label_log(out / "logs" / f"{name}.parquet", piles=piles)])
+        truth = pl.read_parquet(out / "truth" / f"{name}.parquet")
+        scores.append(score_labels(events, truth))
+        # the pile records name the material the truth has
+        assert (events["material"].to_numpy() == truth["material"].to_numpy()).mean() >= 0.95
+    n_true = sum(s["true"] for s in scores)
+    precision = sum(s["matched"] for s in scores) / sum(s["detected"] for s in scores)
+    recall = sum(s["matched"] for s in scores) / n_true
+    print(f"fillings {n_true}, precision {precision:.3f}, recall {recall:.3f}", scores)
+    assert n_true == info["fillings"]
+    assert precision >= 0.98 and recall >= 0.98, scores
+    assert max(s["median_boundary_error"] for s in scores) <= 2, scores
+    assert min(s["mass_correct"] for s in scores) >= 0.99, scores
+
+
+def test_label_command_with_pile_records_dir(worksite, tmp_path):
+    from typer.testing import CliRunner
+
+    from dreamfill.cli import app
+
+    out, info = worksite
+    fills_path = tmp_path / "fills.parquet"
+    r = CliRunner().invoke(
+        app, ["label", str(out / "logs"), "--piles", str(out), "--out", str(fills_path)]
+    )
+    assert r.exit_code == 0, r.output
+    fills = read_fills(fills_path)
+    per = fills.group_by("fill_id").agg(pl.col("t").first(), pl.col("material").first())
+    assert per.height == info["fillings"]
+    assert per["t"].max() == 0.0 and "unknown" not in per["material"].to_list()
+    with pytest.raises(UserError, match="exists already"):
+        simulate_worksite(WorksiteConfig(site="1", machine="L576", hours=0.1, seed=7), out)
+
+
+def test_same_seed_same_log(tmp_path):
+    config = WorksiteConfig(
+        site="2", machine="L586", hours=0.03, seed=3, visits_per_batch=2, visit_fillings=(2, 2)
+    )
+    a = simulate_worksite(config, tmp_path / "a", progress=False)
+    b = simulate_worksite(config, tmp_path / "b", progress=False)
+    assert a["logs"] == b["logs"] and a["fillings"] == b["fillings"] > 0
+    name = a["logs"][0]
+    la = read_log(tmp_path / "a" / "logs" / f"{name}.parquet").data
+    lb = read_log(tmp_path / "b" / "logs" / f"{name}.parquet").data
+    assert la.equals(lb)
+    assert set(la["operator"].unique()) <= {"op-d", "op-e", "op-f"}
+
+
+def test_simulate_fills_cut_at_phase_boundaries(tmp_path):
+    config = FillsConfig(
+        machine="validation", operator="op-b", material="gravel-0-64", n=6, faces=3
+    )
+    fills = simulate_fills(config, tmp_path / "val.parquet", progress=False)
+    back = read_fills(tmp_path / "val.parquet")
+    assert back.equals(fills)
+    per = back.group_by("fill_id", maintain_order=True).agg(
+        pl.len(), pl.col("duration").first(), pl.col("f_lift").first(), pl.col("t").last()
+    )
+    assert per.height == 6
+    assert (per["f_lift"] > 60.0).all()  # first row: penetration
+    np.testing.assert_allclose(per["t"], per["duration"], atol=1e-6)
+    assert set(back["material"].unique()) == {"gravel-0-64"}
+    with pytest.raises(UserError, match="exists already"):
+        simulate_fills(config, tmp_path / "val.parquet", progress=False)
