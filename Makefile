@@ -29,7 +29,11 @@ test-slow: .venv
 	$(BIN)/python -m pytest -q -m slow
 
 bench: .venv
-	$(BIN)/python benchmarks/field_speed.py
+	mkdir -p runs/bench
+	$(BIN)/python benchmarks/field_speed.py --json runs/bench/field.json
+	$(BIN)/python benchmarks/label_speed.py
+	$(BIN)/python benchmarks/worldmodel_speed.py --json runs/bench/worldmodel.json
+	$(BIN)/python benchmarks/dream_speed.py --compile --json runs/bench/dream.json
 
 clean:
 	rm -rf $(VENV) runs

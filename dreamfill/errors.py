@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import tomllib
+from pathlib import Path
+from typing import Any
+
 
 class UserError(Exception):
     """Bad input from the user. The message names the file, the field and the expected form."""
@@ -17,3 +21,14 @@ class LogError(UserError, ValueError):
 
 class CheckpointError(UserError, ValueError):
     """A checkpoint that is corrupt, from another version, or for other signals."""
+
+
+def read_toml(path: str | Path, what: str = "TOML file") -> dict[str, Any]:
+    """Parse a TOML file; a missing or broken file is a ConfigError naming it and `what` it is."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such {what}")
+    try:
+        return tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: not a valid TOML file ({err})") from err

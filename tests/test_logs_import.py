@@ -246,7 +246,7 @@ def test_rosbag_mapping_errors(tmp_path):
     with pytest.raises(ConfigError, match=r"lacks \['u_throttle'\]"):
         read_mapping(tmp_path / "map.toml")
     (tmp_path / "map.toml").write_text("[signals\n")
-    with pytest.raises(ConfigError, match="not valid TOML"):
+    with pytest.raises(ConfigError, match="not a valid TOML file"):
         read_mapping(tmp_path / "map.toml")
     assert not (tmp_path / "l.parquet").exists()
 

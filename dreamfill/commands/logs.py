@@ -191,8 +191,9 @@ def register(app: typer.Typer) -> None:
         out: Annotated[Path, typer.Option("--out", help="fills Parquet file to write")],
         machine: Annotated[str, typer.Option(help="machine of the field catalogue")] = "validation",
         operator: Annotated[
-            str, typer.Option(help="expert operator of the field catalogue")
-        ] = "op-a",
+            str,
+            typer.Option(help="expert operator of the field catalogue (op-v: not at any worksite)"),
+        ] = "op-v",
         material: Annotated[str, typer.Option(help="pile material")] = "gravel-0-64",
         n: Annotated[int, typer.Option("--n", help="number of fillings")] = 200,
         seed: Annotated[int, typer.Option(help="seed")] = 0,

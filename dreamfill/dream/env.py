@@ -66,6 +66,14 @@ def check_actions(actions: Any, n: int) -> np.ndarray:
     return np.clip(a, ACT_LOW, ACT_HIGH)
 
 
+def check_options(time_limit: str, w1: float) -> None:
+    """The episode options both envs take: a known time-limit rule and a positive w1."""
+    if time_limit not in TIME_LIMITS:
+        raise ConfigError(f"time_limit must be one of {TIME_LIMITS}, got {time_limit!r}")
+    if not w1 > 0:
+        raise ConfigError(f"w1 must be a positive mass in kg, got {w1!r}")
+
+
 def make_dreamer(
     model: str | Path | WorldModel | object,
     data: str | Path | pl.DataFrame,
@@ -129,10 +137,7 @@ class DreamEnv(gym.Env):
         precision: str = "float32",
         compile: bool = False,
     ) -> None:
-        if time_limit not in TIME_LIMITS:
-            raise ConfigError(f"time_limit must be one of {TIME_LIMITS}, got {time_limit!r}")
-        if not w1 > 0:
-            raise ConfigError(f"w1 must be a positive mass in kg, got {w1!r}")
+        check_options(time_limit, w1)
         self.dreamer = make_dreamer(
             model, data, kappa, normalizer, pile, material, site, device, precision, compile
         )

@@ -31,7 +31,7 @@ from dreamfill.signals import ACTION_REPEAT, DT, W1
 from dreamfill.worldmodel.model import WorldModel
 
 from .core import Dream
-from .env import TIME_LIMITS, action_space, check_actions, make_dreamer, observation_space, reward
+from .env import action_space, check_actions, check_options, make_dreamer, observation_space, reward
 from .priming import Filter
 from .table1 import KAPPA
 
@@ -59,10 +59,7 @@ class BatchedDreamEnv(VecEnv):
     ) -> None:
         if not (isinstance(n_envs, int) and n_envs >= 1):
             raise ConfigError(f"n_envs must be a positive integer, got {n_envs!r}")
-        if time_limit not in TIME_LIMITS:
-            raise ConfigError(f"time_limit must be one of {TIME_LIMITS}, got {time_limit!r}")
-        if not w1 > 0:
-            raise ConfigError(f"w1 must be a positive mass in kg, got {w1!r}")
+        check_options(time_limit, w1)
         self.dreamer = make_dreamer(
             model, data, kappa, normalizer, pile, material, site, device, precision, compile
         )

@@ -7,11 +7,11 @@ the file, the field and the allowed form, so a user can fix the file without rea
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from dreamfill import errors
 from dreamfill.errors import ConfigError
 
 
@@ -31,13 +31,7 @@ class FieldSpec:
 
 def read_toml(path: str | Path) -> tuple[Path, dict[str, Any]]:
     """Parse a TOML file; a missing or broken file is a ConfigError naming it."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such file")
-    try:
-        return path, tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path}: not a valid TOML file ({err})") from err
+    return Path(path), errors.read_toml(path, "file")
 
 
 def _number(path: Path, name: str, value: Any, spec: FieldSpec) -> float:

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import csv
 import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,7 +40,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.csv as pacsv
 
-from dreamfill.errors import ConfigError, LogError, UserError
+from dreamfill.errors import ConfigError, LogError, UserError, read_toml
 from dreamfill.logs.log import (
     CHUNK_ROWS,
     IDENTIFIERS,
@@ -199,12 +198,7 @@ class BagMapping:
 def read_mapping(path: str | Path) -> BagMapping:
     """Parse and check a mapping TOML (see the module docstring for the form)."""
     path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such mapping file") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML ({err})") from err
+    doc = read_toml(path, "mapping file")
     needed = [*SIGNAL_COLUMNS, "m_scale", "m_scale_valid"]
     table = doc.get("signals", {})
     missing = [c for c in needed if c not in table]

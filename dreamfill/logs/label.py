@@ -19,7 +19,6 @@ every record, both are "unknown".
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -28,7 +27,7 @@ import numpy as np
 import polars as pl
 from tqdm import tqdm
 
-from dreamfill.errors import ConfigError, LogError
+from dreamfill.errors import ConfigError, LogError, read_toml
 from dreamfill.logs.fills import FILLS_SCHEMA, PER_SAMPLE, validate_fills
 from dreamfill.logs.log import GapReport, iter_log
 from dreamfill.signals import DT, F_LIFT_PENETRATION, THETA_TILT_EXIT
@@ -76,12 +75,7 @@ class LabelConfig:
     def from_toml(cls, path: str | Path) -> LabelConfig:
         """Thresholds from a TOML file of `name = number` lines (any subset of the fields)."""
         path = Path(path)
-        try:
-            doc = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: no such labeller config") from None
-        except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"{path}: not valid TOML ({err})") from err
+        doc = read_toml(path, "labeller config")
         names = [f.name for f in fields(cls)]
         unknown = [k for k in doc if k not in names]
         if unknown:

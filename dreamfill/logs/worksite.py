@@ -401,8 +401,9 @@ class FillsConfig:
 
     machine: str = "validation"
     """Machine of the field catalogue."""
-    operator: str = "op-a"
-    """Controller name (an expert of the field catalogue)."""
+    operator: str = "op-v"
+    """Controller name (an expert of the field catalogue; `op-v` works at neither worksite, so
+    the validation set's operator is unseen in training)."""
     material: str = "gravel-0-64"
     """Material of the piles."""
     n: int = 200

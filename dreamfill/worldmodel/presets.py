@@ -7,10 +7,9 @@ fields); `base = "quick"` at the top starts from a named preset and overrides wh
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from pathlib import Path
 
-from dreamfill.errors import ConfigError
+from dreamfill.errors import ConfigError, read_toml
 from dreamfill.worldmodel.model import ModelConfig
 from dreamfill.worldmodel.train import TrainConfig
 
@@ -43,12 +42,7 @@ def load_preset(preset: str | Path) -> tuple[ModelConfig, TrainConfig]:
         raise ConfigError(
             f"unknown preset {name!r}; expected one of {list(MODEL_PRESETS)} or a .toml file"
         )
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such preset file")
-    try:
-        doc = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path}: not valid TOML ({err})") from err
+    doc = read_toml(path, "preset file")
     unknown = set(doc) - {"base", "model", "train"}
     if unknown:
         raise ConfigError(
