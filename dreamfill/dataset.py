@@ -18,7 +18,7 @@ import numpy as np
 import polars as pl
 import torch
 
-from dreamfill.errors import LogError
+from dreamfill.errors import CheckpointError, LogError
 from dreamfill.signals import (
     ACTIONS,
     FILTER_MAX_TIME,
@@ -49,6 +49,10 @@ class Normalizer:
     """Standard deviation of the final mass [kg]."""
     time_scale: float = T_LOAD_MAX
     """Elapsed loading time is fed as t / time_scale."""
+    delta_std: tuple[float, ...] | None = None
+    """Standard deviation of each observation's one-step increment x_{t+1} − x_t within a
+    filling, signal units (floored): the scale of a residual model's targets. None in
+    statistics saved before residual models existed (such models are not residual)."""
 
     @classmethod
     def fit(cls, fills: pl.DataFrame) -> Normalizer:
@@ -59,13 +63,24 @@ class Normalizer:
         per_fill = fills.group_by("fill_id", maintain_order=True).agg(pl.col("mass").first())
         mass = per_fill["mass"].to_numpy()
         floor = 1e-3
+        obs_std = np.maximum(obs.std(0), floor)
+        steps = (
+            fills.sort(["fill_id", "t"], maintain_order=True)
+            .select(pl.col(name).diff().over("fill_id") for name in OBSERVATIONS)
+            .drop_nulls()
+            .to_numpy()
+            .astype(np.float64)
+        )
+        delta = steps.std(0) if len(steps) else np.zeros(len(OBSERVATIONS))
         return cls(
             obs_mean=tuple(obs.mean(0).tolist()),
-            obs_std=tuple(np.maximum(obs.std(0), floor).tolist()),
+            obs_std=tuple(obs_std.tolist()),
             act_mean=tuple(act.mean(0).tolist()),
             act_std=tuple(np.maximum(act.std(0), floor).tolist()),
             mass_mean=float(mass.mean()),
             mass_std=float(max(mass.std(), 1.0)),
+            # Floored at 1e-4 of the signal's spread, so a constant signal cannot blow up.
+            delta_std=tuple(np.maximum(delta, 1e-4 * obs_std).tolist()),
         )
 
     def to_dict(self) -> dict:
@@ -101,6 +116,59 @@ class Normalizer:
     def decode_mass(self, m: torch.Tensor) -> torch.Tensor:
         """Normalised mass → kg."""
         return m * self.mass_std + self.mass_mean
+
+    def obs_coding(self, residual: bool, device: torch.device | str | None = None) -> ObsCoding:
+        """How a model's observation outputs relate to the next normalised observation."""
+        if not residual:
+            return ObsCoding(None)
+        if self.delta_std is None or len(self.delta_std) != len(OBSERVATIONS):
+            raise CheckpointError(
+                "a residual world model needs the increment scales 'delta_std' (one per "
+                f"observation {OBSERVATIONS}) in its normalizer statistics; got "
+                f"{self.delta_std!r}"
+            )
+        scale = np.asarray(self.delta_std, dtype=np.float64) / np.asarray(self.obs_std)
+        return ObsCoding(torch.tensor(scale, dtype=torch.float32, device=device))
+
+
+class ObsCoding:
+    """The one place that turns an MDN's observation output into the next observation.
+
+    Absolute models (`scale` None) predict the normalised x_{t+1} itself. Residual models
+    predict Δ = (x_{t+1} − x_t) / std_Δ, i.e. x_{t+1} = x_t + scale · Δ in normalised units with
+    scale = std_Δ / obs_std. Training targets (`target`), evaluation rollouts and dreams all go
+    through this class, so they cannot disagree.
+    """
+
+    def __init__(self, scale: torch.Tensor | None) -> None:
+        self.scale = scale
+        """[6] increment scale in normalised units, or None for an absolute model."""
+
+    @property
+    def residual(self) -> bool:
+        return self.scale is not None
+
+    def _scale(self, like: torch.Tensor) -> torch.Tensor:
+        assert self.scale is not None
+        return self.scale.to(device=like.device, dtype=like.dtype)
+
+    def next_obs(self, x_t: torch.Tensor, y_x: torch.Tensor) -> torch.Tensor:
+        """Normalised x_{t+1} [..., 6] from normalised x_t and the MDN's observation part."""
+        if self.scale is None:
+            return y_x
+        return x_t + y_x * self._scale(y_x)
+
+    def target(self, x_t: torch.Tensor, x_next: torch.Tensor) -> torch.Tensor:
+        """The MDN target for x_t → x_{t+1} (normalised): the inverse of `next_obs`."""
+        if self.scale is None:
+            return x_next
+        return (x_next - x_t) / self._scale(x_next)
+
+    def log_det(self) -> float:
+        """log |d x_{t+1} / d y_x| per step: turns a density of y_x into one of x_{t+1}."""
+        if self.scale is None:
+            return 0.0
+        return float(self.scale.double().log().sum())
 
 
 # --- the paper's filter (§5.1) ---------------------------------------------------------------

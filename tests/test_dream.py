@@ -75,15 +75,16 @@ def norm(fills) -> Normalizer:
     return Normalizer.fit(fills)
 
 
-def random_model(hidden: int = 16, seed: int = 0) -> WorldModel:
+def random_model(hidden: int = 16, seed: int = 0, residual: bool = False) -> WorldModel:
     torch.manual_seed(seed)
-    return WorldModel(ModelConfig(hidden_size=hidden, n_mixtures=3)).eval()
+    return WorldModel(ModelConfig(hidden_size=hidden, n_mixtures=3, residual=residual)).eval()
 
 
-def ramp_model(norm: Normalizer, hidden: int = 8) -> WorldModel:
+def ramp_model(norm: Normalizer, hidden: int = 8, residual: bool = False) -> WorldModel:
     """LSTM unit 0 integrates u_tilt (θ_tilt = exit angle when h0 = 0.5), unit 1 u_throttle
-    (normalised mass −1 + 2·h1); both with forget and input gates held open."""
-    model = WorldModel(ModelConfig(hidden_size=hidden, n_mixtures=2))
+    (normalised mass −1 + 2·h1); both with forget and input gates held open. Residual: θ_tilt
+    instead rises by 0.1° per model step, plus a share of h0."""
+    model = WorldModel(ModelConfig(hidden_size=hidden, n_mixtures=2, residual=residual))
     h, m, k = hidden, 2, N_TARGETS
     with torch.no_grad():
         for p in model.parameters():
@@ -100,6 +101,9 @@ def ramp_model(norm: Normalizer, hidden: int = 8) -> WorldModel:
         for comp in range(m):
             mu = m + comp * k
             model.head.weight[mu + TILT, 0] = x_exit / 0.5
+            if residual:  # Δ in units of the increment scale
+                model.head.weight[mu + TILT, 0] = 0.1 / norm.delta_std[TILT]
+                model.head.bias[mu + TILT] = 0.1 / norm.delta_std[TILT]
             model.head.weight[mu + N_TARGETS - 1, 1] = 2.0
             model.head.bias[mu + N_TARGETS - 1] = -1.0
             model.head.bias[m + m * k + comp * k : m + m * k + (comp + 1) * k] = -3.0
@@ -113,9 +117,10 @@ def decoded_tilt(norm: Normalizer, z: np.ndarray) -> float:
 # --- the model step, priming and sampling ------------------------------------------------
 
 
-def test_dream_step_is_the_world_models_step(fills, norm):
+@pytest.mark.parametrize("residual", [False, True])
+def test_dream_step_is_the_world_models_step(fills, norm, residual):
     """One dream step = WorldModel.step on normalizer.inputs(decode_obs(x̂), a, t) (κ = 0)."""
-    model = random_model()
+    model = random_model(residual=residual)
     env = DreamEnv(model, fills, kappa=0.0, normalizer=norm, seed=1)
     z, _ = env.reset()
     d = env.dreamer
@@ -128,12 +133,14 @@ def test_dream_step_is_the_world_models_step(fills, norm):
     y = sample_mixture(mix, 0.0, None, None)
     assert torch.allclose(new.h, h[0], atol=1e-6)
     assert torch.allclose(new.c, c[0], atol=1e-6)
-    assert torch.allclose(new.x, y[:, :6], atol=1e-5)
+    coding = norm.obs_coding(residual)
+    assert torch.allclose(new.x, coding.next_obs(dream.x, y[:, :6]), atol=1e-5)
     assert int(new.k[0]) == int(dream.k[0]) + 1
 
 
-def test_priming_reads_the_first_ten_percent_from_t0(fills, norm):
-    model = random_model()
+@pytest.mark.parametrize("residual", [False, True])
+def test_priming_reads_the_first_ten_percent_from_t0(fills, norm, residual):
+    model = random_model(residual=residual)
     env = DreamEnv(model, fills, kappa=0.0, normalizer=norm)
     fill_id = 105
     z, info = env.reset(options={"fill_id": fill_id})
@@ -149,8 +156,11 @@ def test_priming_reads_the_first_ten_percent_from_t0(fills, norm):
     h, c = z[6 : 6 + 16], z[6 + 16 :]
     assert np.allclose(h, state[0][0, 0].numpy(), atol=1e-5)
     assert np.allclose(c, state[1][0, 0].numpy(), atol=1e-5)
-    # κ = 0: x̂ is the mean of the most probable component of the last priming prediction.
-    assert np.allclose(z[:6], sample_mixture(mix, 0.0, None, None)[0, :6].numpy(), atol=1e-5)
+    # κ = 0: x̂ is the mean of the most probable component of the last priming prediction
+    # (for a residual model: added to the last primed observation, in normalised units).
+    y = sample_mixture(mix, 0.0, None, None)[:, :6]
+    x_hat = norm.obs_coding(residual).next_obs(norm.encode_obs(obs[-1:]), y)
+    assert np.allclose(z[:6], x_hat[0].numpy(), atol=1e-5)
     assert info["fill_id"] == fill_id and info["pile"] == "pile2"
     assert info["loading_time"] == pytest.approx(p * DT)
 
@@ -214,10 +224,11 @@ def test_time_limit_truncates_at_22_5_s_or_fails(fills, norm):
 # --- the batched dream -------------------------------------------------------------------
 
 
-def test_batched_equals_single_dreams_at_kappa_zero(fills, norm):
+@pytest.mark.parametrize("residual", [False, True])
+def test_batched_equals_single_dreams_at_kappa_zero(fills, norm, residual):
     """Same priming (seeds s + i), κ = 0: same observations, terminations, rewards, resets."""
     n, seed, steps = 5, 7, 70
-    model = ramp_model(norm)
+    model = ramp_model(norm, residual=residual)
     batched = BatchedDreamEnv(n, model, fills, kappa=0.0, normalizer=norm, seed=seed)
     singles = [DreamEnv(model, fills, kappa=0.0, normalizer=norm, seed=seed + i) for i in range(n)]
     obs = batched.reset()
@@ -437,13 +448,13 @@ def test_table1_drives_sb3_ppo(fills, norm):
 
 
 @pytest.mark.slow
-def test_compiled_dream_equals_eager(fills, norm):
+@pytest.mark.parametrize("residual", [False, True])
+def test_compiled_dream_equals_eager(fills, norm, residual):
     """torch.compile of the head and sampling changes no number (slow: it compiles)."""
     out = []
     for compile in (False, True):
-        env = BatchedDreamEnv(
-            3, random_model(hidden=32), fills, normalizer=norm, seed=4, compile=compile
-        )
+        model = random_model(hidden=32, residual=residual)
+        env = BatchedDreamEnv(3, model, fills, normalizer=norm, seed=4, compile=compile)
         obs = [env.reset()]
         for _ in range(4):
             obs.append(env.step(np.tile([0.3, 0.1, 0.6], (3, 1)))[0])

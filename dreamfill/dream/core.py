@@ -239,11 +239,16 @@ class Dreamer:
         self._tilt_std = float(normalizer.obs_std[THETA_TILT])
         self._tilt_mean = float(normalizer.obs_mean[THETA_TILT])
         self._time_step = DT / normalizer.time_scale
+        try:
+            self._coding = normalizer.obs_coding(model.config.residual, self.device)
+        except CheckpointError as err:
+            raise CheckpointError(f"{source}: {err}") from err
         n_fills, hidden = len(priming), self.hidden_size
         # Priming is deterministic (true signals, no sampling): each filling is primed once.
         self._primed = torch.zeros(n_fills, dtype=torch.bool)
         self._cache_h = torch.zeros(n_fills, hidden, device=self.device)
         self._cache_c = torch.zeros(n_fills, hidden, device=self.device)
+        self._cache_x = torch.zeros(n_fills, MASS_INDEX, device=self.device)
         m = model.config.n_mixtures
         self._cache_pi = torch.zeros(n_fills, m, device=self.device)
         self._cache_mu = torch.zeros(n_fills, m, N_TARGETS, device=self.device)
@@ -275,6 +280,8 @@ class Dreamer:
         _, (h, c) = self.model.lstm(packed)
         mix = self.model.mixture(h[0])
         self._cache_h[index], self._cache_c[index] = h[0], c[0]
+        last = (lengths - 1).to(self.device)
+        self._cache_x[index] = self.priming.inputs[index, last, :MASS_INDEX]
         self._cache_pi[index], self._cache_mu[index], self._cache_ls[index] = mix
         self._primed[torch.from_numpy(todo)] = True
 
@@ -283,7 +290,8 @@ class Dreamer:
         """Dreams primed on the given fillings (positions in the priming set).
 
         The LSTM has read the filling's first P samples (t = 0 … (P−1)·DT); x̂ is drawn from
-        its prediction for t = P·DT, where the dream continues.
+        its prediction for t = P·DT (from the last primed sample, for a residual model), where
+        the dream continues.
         """
         fills = np.asarray(fills, dtype=np.int64)
         self._prime(fills)
@@ -293,7 +301,8 @@ class Dreamer:
         y = sample_mixture(mix, self.kappa, u, eps)
         k = torch.from_numpy(self.priming.lengths[fills]).to(self.device)
         # Fresh dense tensors: the same strides as the model step returns (no recompiles).
-        x = y.new_empty(len(fills), MASS_INDEX).copy_(y[:, :MASS_INDEX])
+        x_next = self._coding.next_obs(self._cache_x[index], y[:, :MASS_INDEX])
+        x = y.new_empty(len(fills), MASS_INDEX).copy_(x_next)
         m = y.new_empty(len(fills)).copy_(y[:, MASS_INDEX])
         dream = Dream(x, self._cache_h[index], self._cache_c[index], m, k)
         self.check_finite(dream, fills)
@@ -313,7 +322,7 @@ class Dreamer:
         """MDN head on the new h, sampling at κ, freezing of ended dreams, end tests."""
         y = sample_mixture(self.model.mixture(h), self.kappa, u, eps)
         alive = ~done
-        x = torch.where(alive[:, None], y[:, :MASS_INDEX], x)
+        x = torch.where(alive[:, None], self._coding.next_obs(x, y[:, :MASS_INDEX]), x)
         m = torch.where(alive, y[:, MASS_INDEX], m)
         k = k + alive
         theta_tilt = x[:, THETA_TILT] * self._tilt_std + self._tilt_mean  # decoded, deg

@@ -61,6 +61,7 @@ def rollouts(
     model.eval()
     device = model.head.weight.device
     norm = seqs.normalizer
+    coding = norm.obs_coding(model.config.residual, device)
     gen = torch.Generator(device=device).manual_seed(config.seed)
     preds: dict[str, list[np.ndarray]] = {h: [] for h in HORIZONS}
     masses: dict[str, list[np.ndarray]] = {h: [] for h in HORIZONS}
@@ -89,7 +90,7 @@ def rollouts(
                 step_in[:, : len(OBSERVATIONS)] = x_in
             mixture, state = model.step(step_in, state)
             y = sample(mixture, config.kappa, gen if config.kappa > 0 else None)
-            x_hat = y[:, :MASS_INDEX]
+            x_hat = coding.next_obs(step_in[:, :MASS_INDEX], y[:, :MASS_INDEX])
             out[:, t] = x_hat
             at_last = last == t
             mass[at_last] = y[at_last, MASS_INDEX]
@@ -103,6 +104,40 @@ def rollouts(
                 preds[h].append(pred)
             masses[h].append(m[k * b : (k + 1) * b])
     return {"pred": preds, "mass": {h: np.concatenate(v) for h, v in masses.items()}}
+
+
+@torch.no_grad()
+def free_running_errors(
+    model: WorldModel, seqs: Sequences, index: np.ndarray, batch_size: int
+) -> tuple[torch.Tensor, int]:
+    """Squared errors of h = T rollouts (κ = 0) of fillings `index`, in normalised units.
+
+    The same rollout as `rollouts` at h = T (true observations up to WARMUP, then the model's
+    own), but only the sums: returns (per-signal sum of squared errors [6] float64, number of
+    scored steps). For the held-out free-running RMSE of the training log.
+    """
+    was_training = model.training
+    model.eval()
+    device = model.head.weight.device
+    coding = seqs.normalizer.obs_coding(model.config.residual, device)
+    k = len(OBSERVATIONS)
+    sq, count = torch.zeros(k, dtype=torch.float64, device=device), 0
+    for s in range(0, len(index), batch_size):
+        batch = seqs.batch(index[s : s + batch_size]).to(device)
+        state = model.initial_state(batch.inputs.shape[0], device)
+        x_hat = batch.inputs[:, 0, :k]
+        for t in range(batch.inputs.shape[1]):
+            step_in = batch.inputs[:, t]
+            if t > WARMUP:
+                step_in = torch.cat([x_hat, step_in[:, k:]], 1)
+            mixture, state = model.step(step_in, state)
+            x_hat = coding.next_obs(step_in[:, :k], sample(mixture, 0.0)[:, :MASS_INDEX])
+            if t >= WARMUP:
+                err = (x_hat - batch.target_x[:, t]) * batch.mask[:, t, None]
+                sq += (err.double() ** 2).sum(0)
+                count += int(batch.mask[:, t].sum())
+    model.train(was_training)
+    return sq, count
 
 
 def metrics(seqs: Sequences, result: dict, preset_target_mape: float | None = None) -> dict:

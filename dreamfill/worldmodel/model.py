@@ -1,8 +1,9 @@
 """The world model (§3.1, §4.3.1): one LSTM layer feeding a mixture density network.
 
-It predicts y_{t+1} = (x_{t+1}, m) — the six observations and the final bucket mass, all
-normalised — from x_t, a_t, the elapsed loading time and the LSTM state. The same module trains
-over whole sequences (`forward`) and steps one tick at a time with explicit state (`step`).
+It predicts y_{t+1} = (x_{t+1}, m) — the six observations (or, with `ModelConfig.residual`,
+their scaled increments) and the final bucket mass, all normalised — from x_t, a_t, the
+elapsed loading time and the LSTM state. The same module trains over whole sequences
+(`forward`) and steps one tick at a time with explicit state (`step`).
 """
 
 from __future__ import annotations
@@ -53,6 +54,11 @@ class ModelConfig:
     """Soft lower bound on log σ (normalised units), so σ cannot collapse to zero."""
     log_sigma_max: float = 2.0
     """Soft upper bound on log σ, so σ cannot blow up."""
+    residual: bool = False
+    """The MDN's observation part models the increment Δx = (x_{t+1} − x_t) / std_Δ (each
+    signal's own one-step scale, `Normalizer.delta_std`) instead of x_{t+1}; the mass stays
+    absolute. False is the paper's formulation, the presets' choice, and what checkpoints
+    without the field load as."""
 
 
 def mixture_log_prob(

@@ -15,6 +15,9 @@ from dreamfill.worldmodel.train import TrainConfig
 
 MODEL_PRESETS: dict[str, ModelConfig] = {
     # §5.2: one LSTM layer of 512 units, M = 3 — 1 096 237 trainable parameters.
+    # Absolute targets, as the paper. `[model] residual = true` in a TOML preset predicts
+    # increments instead: better one-step NLL and free-running angles on the quick data, but
+    # worse mass MAPE and wheel speed, so not the default (see ModelConfig.residual).
     "paper": ModelConfig(hidden_size=512, n_mixtures=3),
     # Small enough to train in minutes on 2 CPU cores.
     "quick": ModelConfig(hidden_size=64, n_mixtures=3),

@@ -29,6 +29,7 @@ from dreamfill.dataset import (
     SPLIT_BY,
     Batch,
     Normalizer,
+    ObsCoding,
     Sequences,
     epoch_batches,
     filter_fills,
@@ -45,6 +46,7 @@ from dreamfill.worldmodel.checkpoint import (
     remove_stale_temporaries,
     save_checkpoint,
 )
+from dreamfill.worldmodel.evaluate import free_running_errors
 from dreamfill.worldmodel.model import (
     MASS_INDEX,
     Mixture,
@@ -115,15 +117,22 @@ class TrainingDiverged(UserError):
 # --- the loss (Eq. 10) -----------------------------------------------------------------------
 
 
-def sequence_nll(mixture: Mixture, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, int]:
+def sequence_nll(
+    mixture: Mixture, batch: Batch, coding: ObsCoding | None = None
+) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Summed NLL of x_{t+1} over real steps and of m at each filling's last step.
 
     Returns (nll_x_sum, nll_m_sum, values): the NLL of the observations (marginal over x), of
     the final mass (marginal over m) and the number of predicted values they cover
     (6 per step + 1 per filling). Computed in float32 whatever the autocast precision.
+    `coding` (a residual model's `ObsCoding`) maps x_{t+1} to the model's target; the NLL is
+    still of the normalised x_{t+1} (the change of variables adds a constant), so residual and
+    absolute models report comparable numbers.
     """
     mix = Mixture(*(v.float() for v in mixture))
-    lp_x = mixture_log_prob(*marginal(mix, slice(0, MASS_INDEX)), batch.target_x)
+    coding = coding or ObsCoding(None)
+    target_x = coding.target(batch.inputs[..., :MASS_INDEX], batch.target_x)
+    lp_x = mixture_log_prob(*marginal(mix, slice(0, MASS_INDEX)), target_x) - coding.log_det()
     nll_x = -(lp_x * batch.mask).sum()
     rows = torch.arange(batch.last.shape[0], device=batch.last.device)
     last = Mixture(*(v[rows, batch.last] for v in marginal(mix, MASS_INDEX)))
@@ -222,13 +231,14 @@ def evaluate_nll(
 ) -> dict[str, float]:
     """Held-out NLL in nats per predicted value (and per x value, per filling's mass)."""
     model.eval()
+    coding = seqs.normalizer.obs_coding(model.config.residual, device)
     sums = [0.0, 0.0, 0.0, 0.0]  # nll_x, nll_m, x values, fillings
     mine = np.arange(len(seqs))[d.rank :: d.world]
     for i in range(0, len(mine), batch_size):
         batch = seqs.batch(mine[i : i + batch_size]).to(device)
         with autocast(precision, device):
             mixture, _ = model(batch.inputs)
-        nll_x, nll_m, values = sequence_nll(mixture, batch)
+        nll_x, nll_m, values = sequence_nll(mixture, batch, coding)
         n = batch.last.shape[0]
         step = [nll_x.item(), nll_m.item(), values - n, n]
         sums = [a + b for a, b in zip(sums, step, strict=True)]
@@ -239,6 +249,22 @@ def evaluate_nll(
         "nll_x": nll_x / n_x,
         "nll_m": nll_m / n_m,
     }
+
+
+@torch.no_grad()
+def free_running_rmse(
+    model: WorldModel, seqs: Sequences, batch_size: int, device: torch.device, d: Dist = Dist()
+) -> float:
+    """Held-out RMSE of h = T rollouts (κ = 0), normalised units, averaged over the signals.
+
+    What the dream sees: the model fed its own predictions. Teacher-forced NLL can improve
+    while this diverges, so the epoch log shows both (early stopping still uses the NLL).
+    """
+    mine = np.arange(len(seqs))[d.rank :: d.world]
+    sq, count = free_running_errors(model, seqs, mine, batch_size)
+    sums = _all_sum([*sq.tolist(), float(count)], d, device)
+    n = max(sums[-1], 1.0)
+    return float(np.mean([math.sqrt(v / n) for v in sums[:-1]]))
 
 
 # --- training --------------------------------------------------------------------------------
@@ -338,6 +364,7 @@ def train(
     if d.world > 1 and config.batch_size < d.world:
         raise ConfigError(f"batch_size {config.batch_size} is smaller than {d.world} ranks")
 
+    coding = normalizer.obs_coding(model_config.residual, dev)
     torch.manual_seed(config.seed)
     model = WorldModel(model_config).to(dev)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
@@ -425,7 +452,7 @@ def train(
             batch = train_seqs.batch(index[d.rank :: d.world]).to(dev)
             with autocast(config.precision, dev):
                 mixture, _ = ddp_model(batch.inputs)
-            nll_x, nll_m, values = sequence_nll(mixture, batch)
+            nll_x, nll_m, values = sequence_nll(mixture, batch, coding)
             g_nll_x, g_nll_m, g_values, g_steps = _all_sum(
                 [nll_x.item(), nll_m.item(), values, float(batch.mask.sum())], d, dev
             )
@@ -467,6 +494,7 @@ def train(
                 )
         bar.close()
         held_out = evaluate_nll(model, test_seqs, config.batch_size, dev, config.precision, d)
+        held_out["free_rmse"] = free_running_rmse(model, test_seqs, config.batch_size, dev, d)
         loop["epoch"] += 1
         loop["batch"] = 0
         history.append({"epoch": loop["epoch"], "step": loop["step"], **held_out})
@@ -481,7 +509,8 @@ def train(
         if d.main:
             log(
                 f"epoch {loop['epoch']}: held-out NLL {held_out['nll']:.4f} nats/value "
-                f"(x {held_out['nll_x']:.4f}, mass {held_out['nll_m']:.4f})"
+                f"(x {held_out['nll_x']:.4f}, mass {held_out['nll_m']:.4f}); free-running "
+                f"(h = T) RMSE {held_out['free_rmse']:.3f} of the signals' std"
                 + (" best" if improved else "")
             )
         if improved:
