@@ -64,17 +64,7 @@ def test_signals_finite_and_in_range_for_10000_random_steps():
     low = np.array([-1.0, -1.0, 0.0])
     for _ in range(10_000):
         field.step(rng.uniform(low, 1.0, size=(len(mats), 3)))
-        true = np.stack(
-            [
-                np.degrees(field.theta_tilt),
-                np.degrees(field.theta_lift),
-                1e-3 * field.f_tilt,
-                1e-3 * field.f_lift,
-                field.v_w,
-                1e-3 * field.f_t * L576.wheel_radius,
-            ],
-            1,
-        )
+        true = field.true_signals()
         assert np.isfinite(true).all() and np.isfinite(field.obs).all()
         assert (true >= OBS_LOW).all() and (true <= OBS_HIGH).all(), true
         if (field.phase == DONE).all():

@@ -389,8 +389,9 @@ class Field:
         win[:, _N_FOOT : _N_FOOT + 6] += (spill / (g.width * DX * 6))[:, None]
         self.h.reshape(-1)[idx] = win
 
-    def _measure(self) -> np.ndarray:
-        true = np.stack(
+    def true_signals(self) -> np.ndarray:
+        """The six observations [N, 6] without sensor noise or clipping (signal units)."""
+        return np.stack(
             [
                 np.degrees(self.theta_tilt),
                 np.degrees(self.theta_lift),
@@ -401,6 +402,9 @@ class Field:
             ],
             axis=1,
         )
+
+    def _measure(self) -> np.ndarray:
+        true = self.true_signals()
         if self._k_noise >= NOISE_BLOCK:
             self._draw_noise()
         std = SENSOR_STD + SENSOR_REL * np.abs(true)
