@@ -163,35 +163,53 @@ def single_rate(env_kwargs: dict, trials: int, seconds: float) -> float:
     return best_rate(step, 1, trials, seconds)
 
 
-def agreement(env_kwargs: dict, n: int, max_steps: int = 120) -> dict:
-    """Mean predicted final mass and episode length of n dreams' first episodes, per precision."""
-    out = {}
-    for precision in ("float32", "bfloat16"):
-        env = BatchedDreamEnv(n, **env_kwargs, precision=precision)
-        env.seed(12345)
-        env.reset()
-        mass, length = np.full(n, np.nan), np.zeros(n, dtype=int)
-        ended, truncated = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
-        actions = np.tile(ACTION, (n, 1))
-        for step in tqdm(
-            range(max_steps), desc=f"agreement {precision}", leave=False, mininterval=2.0
+def first_episodes(env_kwargs: dict, n: int, seed: int, max_steps: int = 120) -> dict:
+    """Mean predicted final mass and episode length of n dreams' first episodes."""
+    env = BatchedDreamEnv(n, **env_kwargs)
+    env.seed(seed)
+    env.reset()
+    mass, length = np.full(n, np.nan), np.zeros(n, dtype=int)
+    ended, truncated = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    actions = np.tile(ACTION, (n, 1))
+    for step in tqdm(range(max_steps), desc=f"agreement seed {seed}", leave=False, mininterval=2):
+        _, _, dones, infos = env.step(actions)
+        for i in np.flatnonzero(dones & ~ended):
+            mass[i], length[i] = infos[i]["predicted_mass"], step + 1
+            truncated[i] = infos[i]["TimeLimit.truncated"]
+        ended |= dones
+        if ended.all():
+            break
+    return {
+        "mean_final_mass_kg": float(np.nanmean(mass)),
+        "mean_episode_steps": float(length[ended].mean()),
+        "ended": int(ended.sum()),
+        "terminated_share": float(1 - truncated[ended].mean()),
+    }
+
+
+def agreement(env_kwargs: dict, n: int, seeds: int) -> dict:
+    """bf16 against float32: n dreams per seed, the same seeds for both, a fixed policy.
+
+    The dreams sample at κ, and after a few seconds a dream's path no longer depends on the
+    arithmetic's last bits but on chance, so one seed's difference carries sampling noise: the
+    float32 dream run with other seeds (`float32_other_seeds`) measures that floor. The
+    relative differences are of the means over all seeds' dreams.
+    """
+    runs: dict = {"float32": [], "bfloat16": [], "float32_other_seeds": []}
+    for k in range(seeds):
+        for key, precision, seed in (
+            ("float32", "float32", 12345 + k),
+            ("bfloat16", "bfloat16", 12345 + k),
+            ("float32_other_seeds", "float32", 54321 + k),
         ):
-            _, _, dones, infos = env.step(actions)
-            for i in np.flatnonzero(dones & ~ended):
-                mass[i], length[i] = infos[i]["predicted_mass"], step + 1
-                truncated[i] = infos[i]["TimeLimit.truncated"]
-            ended |= dones
-            if ended.all():
-                break
-        out[precision] = {
-            "mean_final_mass_kg": float(np.nanmean(mass)),
-            "mean_episode_steps": float(length[ended].mean()),
-            "ended": int(ended.sum()),
-            "terminated_share": float(1 - truncated[ended].mean()),
-        }
-    f32, bf16 = out["float32"], out["bfloat16"]
-    out["mass_rel_diff"] = abs(bf16["mean_final_mass_kg"] / f32["mean_final_mass_kg"] - 1)
-    out["length_rel_diff"] = abs(bf16["mean_episode_steps"] / f32["mean_episode_steps"] - 1)
+            runs[key].append(first_episodes(env_kwargs | {"precision": precision}, n, seed))
+    out: dict = {"dreams_per_seed": n, "seeds": seeds, "runs": runs}
+    mean = {key: {m: float(np.mean([r[m] for r in rs])) for m in rs[0]} for key, rs in runs.items()}
+    out["means"] = mean
+    for other in ("bfloat16", "float32_other_seeds"):
+        tag = "" if other == "bfloat16" else "noise_floor_"
+        for metric, name in (("mean_final_mass_kg", "mass"), ("mean_episode_steps", "length")):
+            out[f"{tag}{name}_rel_diff"] = abs(mean[other][metric] / mean["float32"][metric] - 1)
     out["within_2_percent"] = bool(out["mass_rel_diff"] <= 0.02 and out["length_rel_diff"] <= 0.02)
     return out
 
@@ -217,6 +235,7 @@ def main() -> None:
     p.add_argument("--trials", type=int, default=3, help="timed runs per rate (best is kept)")
     p.add_argument("--seconds", type=float, default=1.5, help="length of one timed run")
     p.add_argument("--agreement-dreams", type=int, default=1000, help="0 to skip the check")
+    p.add_argument("--agreement-seeds", type=int, default=4, help="seed sets of those dreams")
     args = p.parse_args()
     if args.json is not None and args.json.exists():
         raise SystemExit(f"{args.json} exists; choose another file or remove it first")
@@ -306,13 +325,21 @@ def main() -> None:
             break
         kwargs = {k: v for k, v in base.items() if k != "seed"} | {"compile": compiled}
         key = "agreement_compiled" if compiled else "agreement"
-        result[key] = a = agreement(kwargs, args.agreement_dreams)
+        result[key] = a = agreement(kwargs, args.agreement_dreams, args.agreement_seeds)
+        f32, bf16 = a["means"]["float32"], a["means"]["bfloat16"]
         print(
-            f"{key}: bf16 vs float32 over {args.agreement_dreams} dreams: mean mass "
-            f"{a['float32']['mean_final_mass_kg']:.0f} vs {a['bfloat16']['mean_final_mass_kg']:.0f}"
-            f" kg ({a['mass_rel_diff']:.2%}), mean length {a['float32']['mean_episode_steps']:.2f}"
-            f" vs {a['bfloat16']['mean_episode_steps']:.2f} steps ({a['length_rel_diff']:.2%})"
+            f"{key}: bf16 vs float32 over {args.agreement_seeds} x {args.agreement_dreams} "
+            f"dreams: mean mass {f32['mean_final_mass_kg']:.0f} vs "
+            f"{bf16['mean_final_mass_kg']:.0f} kg ({a['mass_rel_diff']:.2%}), mean length "
+            f"{f32['mean_episode_steps']:.2f} vs {bf16['mean_episode_steps']:.2f} agent steps "
+            f"({a['length_rel_diff']:.2%}); float32 with other seeds differs by "
+            f"{a['noise_floor_mass_rel_diff']:.2%} / {a['noise_floor_length_rel_diff']:.2%}"
         )
+        pairs = zip(a["runs"]["float32"], a["runs"]["bfloat16"], strict=True)
+        for k, (r32, r16) in enumerate(pairs):
+            dm = r16["mean_final_mass_kg"] / r32["mean_final_mass_kg"] - 1
+            dl = r16["mean_episode_steps"] / r32["mean_episode_steps"] - 1
+            print(f"  seed set {k}: mass {dm:+.2%}, length {dl:+.2%}")
     if args.json is not None:
         write_json(
             args.json,

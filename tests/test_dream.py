@@ -471,3 +471,30 @@ def test_compiled_dream_equals_eager(fills, norm, residual):
         c_ref = lstm_gates(g.float().clone(), c, h_ref)  # it works in place
         c_new = fused_lstm_cell()(g, c, h)
         assert torch.allclose(c_new, c_ref, atol=5e-6) and torch.allclose(h, h_ref, atol=2e-6)
+
+
+def test_bf16_gates_keep_the_weights_to_16_bits():
+    """Split hi/lo weights: with bf16-exact inputs the only error left is rounding the output.
+
+    Plain bf16 weights (split=False) miss that bound on most outputs: they perturb the model
+    itself, which biased real dreams by several percent (GateLinear's docstring).
+    """
+    from dreamfill.dream.core import GateLinear
+
+    gen = torch.Generator().manual_seed(0)
+    weight = 0.1 * torch.randn(256, 80, generator=gen)
+    bias = torch.randn(256, generator=gen)
+    x = torch.randn(64, 80, generator=gen).bfloat16().float()  # exactly representable
+    ref = x.double() @ weight.double().T + bias.double()
+    half_ulp = 2.0 ** (torch.floor(torch.log2(ref.abs())) - 8)  # bf16: 8 significant bits
+    # 16-bit weights err by 2^-17 of each term; plain bf16 ones by up to 2^-9.
+    terms = x.abs().double() @ weight.abs().double().T + bias.abs().double()
+    for split, share_within in ((True, 1.0), (False, 0.8)):
+        out = GateLinear(weight, bias, torch.bfloat16, split=split)(x).double()
+        within = (out - ref).abs() <= half_ulp + 2.0**-15 * terms
+        if split:
+            assert within.all()
+        else:
+            assert within.double().mean() < share_within
+    with pytest.raises(ValueError, match="bfloat16 only"):
+        GateLinear(weight, bias, torch.float32, split=True)

@@ -85,6 +85,20 @@ def test_resume_after_a_stop_ends_with_the_same_weights(fills, tmp_path):
         )
 
 
+def test_input_noise_changes_training_and_resumes_exactly(fills, tmp_path):
+    noisy = dataclasses.replace(CFG, max_epochs=2, input_noise=0.1)
+    _run(fills, tmp_path / "clean", config=dataclasses.replace(CFG, max_epochs=2))
+    _run(fills, tmp_path / "full", config=noisy)
+    _run(fills, tmp_path / "part", config=noisy, max_batches=3)
+    _run(fills, tmp_path / "part", config=noisy, resume=True)
+    a, b = _weights(tmp_path / "full" / "last"), _weights(tmp_path / "part" / "last")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    clean = _weights(tmp_path / "clean" / "last")
+    assert not all(torch.equal(a[k], clean[k]) for k in a)
+    with pytest.raises(ConfigError, match="input_noise"):
+        TrainConfig(input_noise=-0.1)
+
+
 def test_a_diverging_loss_stops_and_names_the_fillings(fills, tmp_path):
     config = TrainConfig(batch_size=8, lr=1e30, max_epochs=2, test_fraction=0.1, checkpoint_every=1)
     with pytest.raises(TrainingDiverged, match=r"fill ids \[\d+(, \d+)*\]") as err:

@@ -161,12 +161,37 @@ class GateLinear:
     On CPU the weight is pre-packed (MKL for float32, oneDNN for bfloat16, the layouts
     `torch.compile(freezing=True)` would use): re-packing W at every model step costs about a
     fifth of the multiply at N = 256. Elsewhere (CUDA) it is a plain `F.linear`.
+
+    bfloat16 keeps the weights to about 16 significant bits, not 8: [W | b] is split into
+    hi = bf16([W | b]) and lo = bf16([W | b] − hi), and one multiply of [x, 1, x, 1] with
+    [hi | lo] (twice the columns) sums both. Plain bf16 weights change the dream: rounding them
+    alone (float32 arithmetic otherwise) lengthened 4 000 paper-preset dreams by 4.0 % and
+    raised their mass by 2.1 %, because the model predicts absolute observations and each
+    step's small increment is the difference of large gate terms. The multiply's inputs and
+    output stay bf16 (about 8 bits, unbiased enough: see the agreement benchmark).
+    `split=False` gives the plain bf16 weights (faster, for measuring what the split costs).
     """
 
-    def __init__(self, weight: torch.Tensor, bias: torch.Tensor, dtype: torch.dtype) -> None:
-        self.weight = weight.detach().to(dtype).contiguous()
-        self.bias = bias.detach().to(dtype).contiguous()
+    def __init__(
+        self,
+        weight: torch.Tensor,
+        bias: torch.Tensor,
+        dtype: torch.dtype,
+        split: bool | None = None,
+    ) -> None:
         self.dtype = dtype
+        self.split = dtype == torch.bfloat16 if split is None else split
+        if self.split and dtype != torch.bfloat16:
+            raise ValueError("split weights are for bfloat16 only")
+        if self.split:
+            full = torch.cat([weight.detach(), bias.detach()[:, None]], 1).float()
+            hi = full.to(dtype)
+            lo = (full - hi.float()).to(dtype)
+            self.weight = torch.cat([hi, lo], 1).contiguous()
+            self.bias = None
+        else:
+            self.weight = weight.detach().to(dtype).contiguous()
+            self.bias = bias.detach().to(dtype).contiguous()
         cpu = weight.device.type == "cpu"
         if cpu and dtype == torch.float32 and hasattr(torch.ops.mkl, "_mkl_linear"):
             self.kind = "mkl"
@@ -175,6 +200,7 @@ class GateLinear:
         else:
             self.kind = "plain"
         self._packed: dict[int, torch.Tensor] = {}
+        self._split_in: dict[int, torch.Tensor] = {}
 
     def packed(self, n: int) -> torch.Tensor:
         """The weight packed for batch size n (made on first use)."""
@@ -185,8 +211,19 @@ class GateLinear:
                 self._packed[n] = torch.ops.mkldnn._reorder_linear_weight(self.weight, n)
         return self._packed[n]
 
+    def _split_input(self, x: torch.Tensor) -> torch.Tensor:
+        """[x, 1, x, 1] in bf16, in a buffer kept per batch size (its ones written once)."""
+        n, k = x.shape
+        buf = self._split_in.get(n)
+        if buf is None or buf.device != x.device:
+            buf = torch.ones(n, 2 * (k + 1), dtype=self.dtype, device=x.device)
+            self._split_in[n] = buf
+        buf[:, :k] = x
+        buf[:, k + 1 : 2 * k + 1] = buf[:, :k]
+        return buf
+
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        x = x.to(self.dtype)
+        x = self._split_input(x) if self.split else x.to(self.dtype)
         n = x.shape[0]
         if self.kind == "mkl":
             return torch.ops.mkl._mkl_linear(x, self.packed(n), self.weight, self.bias, n)

@@ -87,6 +87,12 @@ class TrainConfig:
     """Apply the paper's filter (§5.1: < 15 s, > 6 000 kg) before splitting."""
     checkpoint_every: int = 0
     """Also save `last/` every this many batches (0: only at the end of each epoch)."""
+    input_noise: float = 0.0
+    """Std (normalised units) of Gaussian noise added to the observation inputs x_t while
+    training, never to the targets: against exposure bias, the model cannot copy x_t and must
+    track the state from its history and the commands, as it must when it runs free in a
+    dream. Drawn from a generator seeded by (seed, step, rank), so resuming stays exact; under
+    DDP each rank draws its own noise. 0: the paper's teacher forcing."""
 
     def __post_init__(self) -> None:
         checks = {
@@ -100,13 +106,14 @@ class TrainConfig:
             "mass_weight": self.mass_weight >= 0,
             "precision": self.precision in PRECISIONS,
             "checkpoint_every": self.checkpoint_every >= 0,
+            "input_noise": self.input_noise >= 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise ConfigError(
                 f"train config field {bad[0]!r} = {getattr(self, bad[0])!r} is invalid "
                 f"(batch_size/max_epochs/patience >= 1, lr/grad_clip > 0, test_fraction in "
-                f"(0, 1), split_by in {SPLIT_BY}, precision in {PRECISIONS})"
+                f"(0, 1), split_by in {SPLIT_BY}, precision in {PRECISIONS}, input_noise >= 0)"
             )
 
 
@@ -139,6 +146,17 @@ def sequence_nll(
     nll_m = -mixture_log_prob(*last, batch.target_m.unsqueeze(-1)).sum()
     values = len(OBSERVATIONS) * int(batch.mask.sum()) + int(batch.last.shape[0])
     return nll_x, nll_m, values
+
+
+def corrupt_observations(inputs: torch.Tensor, std: float, seed: int) -> torch.Tensor:
+    """A copy of model inputs [..., 10] with N(0, std²) noise on the observation channels."""
+    gen = torch.Generator(device=inputs.device).manual_seed(seed)
+    noise = torch.randn(
+        (*inputs.shape[:-1], MASS_INDEX), generator=gen, device=inputs.device, dtype=inputs.dtype
+    )
+    out = inputs.clone()
+    out[..., :MASS_INDEX] += std * noise
+    return out
 
 
 # --- devices, precision, processes -----------------------------------------------------------
@@ -381,7 +399,9 @@ def train(
             )
         # A resumed run may stop later or earlier; everything else must match to be exact.
         stops = {"max_epochs", "patience"}
-        saved_cfg = {k: v for k, v in ckpt.train_config.items() if k not in stops}
+        # Fields newer than the checkpoint were at their defaults when it was trained.
+        saved = {**dataclasses.asdict(TrainConfig()), **ckpt.train_config}
+        saved_cfg = {k: v for k, v in saved.items() if k not in stops}
         diff = _config_diff(
             saved_cfg, {k: v for k, v in dataclasses.asdict(config).items() if k not in stops}
         )
@@ -450,8 +470,12 @@ def train(
             index = batches[loop["batch"]]
             t0 = time.perf_counter()
             batch = train_seqs.batch(index[d.rank :: d.world]).to(dev)
+            inputs = batch.inputs
+            if config.input_noise > 0:
+                seed = (config.seed * 1_000_003 + loop["step"]) * 1_009 + d.rank
+                inputs = corrupt_observations(inputs, config.input_noise, seed)
             with autocast(config.precision, dev):
-                mixture, _ = ddp_model(batch.inputs)
+                mixture, _ = ddp_model(inputs)
             nll_x, nll_m, values = sequence_nll(mixture, batch, coding)
             g_nll_x, g_nll_m, g_values, g_steps = _all_sum(
                 [nll_x.item(), nll_m.item(), values, float(batch.mask.sum())], d, dev
