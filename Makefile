@@ -34,6 +34,7 @@ bench: .venv
 	$(BIN)/python benchmarks/label_speed.py
 	$(BIN)/python benchmarks/worldmodel_speed.py --json runs/bench/worldmodel.json
 	$(BIN)/python benchmarks/dream_speed.py --compile --json runs/bench/dream.json
+	$(BIN)/python benchmarks/field_predictability.py --json runs/bench/field_predictability.json
 
 clean:
 	rm -rf $(VENV) runs

@@ -63,6 +63,14 @@ ACTION_REPEAT = 15
 """Model steps per agent step."""
 AGENT_DT = DT * ACTION_REPEAT
 """Agent step [s] (225 ms)."""
+PRIME_FRACTION = 0.1
+"""Share of a filling's samples fed to the LSTM before dreaming (§4.3.2)."""
+
+
+def prime_length(n_samples: int) -> int:
+    """Priming samples for a filling of `n_samples`: 10 %, at least 1."""
+    return max(1, int(n_samples * PRIME_FRACTION))
+
 
 # The bucket-filling cycle (§4.2) and its reward (Eq. 14).
 T_LOAD_MAX = 22.5

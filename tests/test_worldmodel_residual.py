@@ -22,6 +22,7 @@ from dreamfill.worldmodel import (
     ModelConfig,
     WorldModel,
     load_checkpoint,
+    sample,
     save_checkpoint,
 )
 from dreamfill.worldmodel.evaluate import WARMUP, EvalConfig, free_running_errors, rollouts
@@ -157,3 +158,39 @@ def test_h1_rollout_of_a_residual_model_steps_from_the_true_observation(fills, n
     )
     assert count == len(err)
     assert np.allclose(sq.numpy(), (err.astype(np.float64) ** 2).sum(0), rtol=1e-4)
+
+
+def test_the_dream_horizon_runs_free_after_the_dreams_priming(fills, norm):
+    """h = dream: true inputs for the first 10 % (the dream's priming), its own afterwards.
+
+    Up to the priming it is teacher-forced like h = 1; from there it is a free run, and it
+    matches a dream primed the same way: the model state after the priming samples, then
+    each prediction fed back (κ = 0).
+    """
+    from dreamfill.signals import prime_length
+
+    torch.manual_seed(5)
+    model = WorldModel(ModelConfig(hidden_size=8, n_mixtures=2)).eval()
+    seqs = Sequences(fills, norm)
+    result = rollouts(model, seqs, EvalConfig(), progress=False)
+    i = 0
+    n = int(seqs.lengths[i])
+    p = prime_length(n)
+    truth = seqs.obs[seqs.offsets[i] : seqs.offsets[i + 1]].numpy()
+    dream = result["pred"]["dream"][i]
+    assert dream.shape == truth.shape
+    assert np.array_equal(dream[: p + 1], truth[: p + 1])
+    # By hand: prime on the first p true inputs, then feed back the predictions.
+    inputs = seqs.batch(np.array([i])).inputs[0]
+    with torch.no_grad():
+        mix, state = model(inputs[None, :p])
+        x = sample(Mixture(*(v[0, -1:] for v in mix)), 0.0)[:, :MASS_INDEX]
+        expected = []
+        for t in range(p, n - 1):
+            step_in = torch.cat([x, inputs[t : t + 1, MASS_INDEX:]], 1)
+            m, state = model.step(step_in, state)
+            x = sample(m, 0.0)[:, :MASS_INDEX]
+            expected.append(x[0])
+    expected = norm.decode_obs(torch.stack(expected)).numpy()
+    assert np.allclose(dream[p + 1 :], expected, atol=1e-4)
+    assert not np.allclose(dream[p + 1 :], result["pred"]["1"][i][p + 1 :])

@@ -205,7 +205,7 @@ def test_cli_train_and_eval(fills, tmp_path):
     out = _cli("eval-wm", "--model", str(run), "--data", str(val), "--out", str(ev), env=_env())
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = json.loads((ev / "metrics.json").read_text())
-    assert set(metrics["horizons"]) == {"1", "10", "T"}
+    assert set(metrics["horizons"]) == {"1", "10", "T", "dream"}
     n = metrics["n_fills"]
     assert 0 < n <= 12 and len(metrics["mass"]["true"]) == n
     rel = {h: max(metrics["horizons"][h]["rmse_rel"].values()) for h in ("1", "10", "T")}

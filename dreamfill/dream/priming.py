@@ -19,10 +19,8 @@ import torch
 from dreamfill.dataset import Normalizer
 from dreamfill.errors import ConfigError, LogError
 from dreamfill.logs.fills import read_fills, validate_fills
-from dreamfill.signals import ACTIONS, DT, OBSERVATIONS
+from dreamfill.signals import ACTIONS, DT, OBSERVATIONS, prime_length
 
-PRIME_FRACTION = 0.1
-"""Share of a filling's samples fed to the LSTM before dreaming (§4.3.2)."""
 MAX_MEAN_SHIFT = 5.0
 """A data column whose mean lies this many of the model's standard deviations away from the
 model's mean is taken as a unit or signal mismatch, not as a different pile."""
@@ -30,11 +28,6 @@ MAX_STD_RATIO = 20.0
 """Likewise for a column whose spread differs from the model's by more than this factor."""
 
 Filter = str | Sequence[str] | None
-
-
-def prime_length(n_samples: int) -> int:
-    """Priming samples for a filling of `n_samples`: 10 %, at least 1."""
-    return max(1, int(n_samples * PRIME_FRACTION))
 
 
 @dataclass(frozen=True)

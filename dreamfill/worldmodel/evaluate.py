@@ -2,8 +2,10 @@
 
 Prediction horizons h = 1, 10 and T: after a warm-up on the first WARMUP true observations,
 the model predicts h steps ahead from its own predictions and the recorded commands, then is
-given the next true observation. All horizons run as one batch of step() calls. Predictions
-are drawn at temperature κ (default 0: the mean of the most probable component).
+given the next true observation. A fourth, "dream", is h = T after the dream's own priming
+(the first 10 % of the filling, §4.3.2) instead of WARMUP samples: what a dream sees, scored
+from there on. All horizons run as one batch of step() calls. Predictions are drawn at
+temperature κ (default 0: the mean of the most probable component).
 """
 
 from __future__ import annotations
@@ -16,12 +18,12 @@ import torch
 from tqdm import tqdm
 
 from dreamfill.dataset import Sequences
-from dreamfill.signals import OBSERVATIONS, UNITS
+from dreamfill.signals import OBSERVATIONS, UNITS, prime_length
 from dreamfill.worldmodel.model import MASS_INDEX, WorldModel, sample
 
 WARMUP = 4
 """True observations fed before the model predicts on its own (§6.1)."""
-HORIZONS = ("1", "10", "T")
+HORIZONS = ("1", "10", "T", "dream")
 
 # Targets of the world-model issue (the paper's 10.5 % is its validation MAPE, §6.1).
 TARGET_MAPE_PAPER = 10.5
@@ -41,8 +43,21 @@ class EvalConfig:
     """Fillings per batch of step() calls."""
 
 
-def _horizon(h: str, length: int) -> int:
-    return length if h == "T" else int(h)
+def free_from(h: str, n_samples: int) -> int:
+    """First scored row of a filling of n_samples at horizon h (inputs before it are true)."""
+    return prime_length(n_samples) + 1 if h == "dream" else WARMUP + 1
+
+
+def _use_true(t: int, length: int, prime: torch.Tensor) -> list[torch.Tensor | bool]:
+    """Per horizon: whether the input at step t is the true observation."""
+    out: list[torch.Tensor | bool] = []
+    for h in HORIZONS:
+        if h == "dream":
+            out.append(t < prime)
+        else:
+            every = length if h == "T" else int(h)
+            out.append(t < WARMUP or (t - WARMUP) % every == 0)
+    return out
 
 
 @torch.no_grad()
@@ -55,8 +70,8 @@ def rollouts(
     """Predicted observations [signal units] per horizon and the predicted final mass [kg].
 
     Returns {"pred": {h: list of [T, 6] arrays}, "mass": {h: [F] array}} where row t of a
-    prediction array is the model's estimate of x_t (rows < WARMUP + 1 copy the truth) and
-    the mass is read at each filling's last step.
+    prediction array is the model's estimate of x_t (rows before `free_from` copy the truth)
+    and the mass is read at each filling's last step.
     """
     model.eval()
     device = model.head.weight.device
@@ -79,11 +94,14 @@ def rollouts(
         out = torch.zeros_like(true_x)  # out[:, t] = prediction of x_{t+1}
         mass = torch.zeros(nh * b, device=device)
         last = batch.last.repeat(nh)
+        prime = torch.tensor([prime_length(int(seqs.lengths[i])) for i in index], device=device)
         for t in range(length):
-            use_true = torch.tensor(
-                [t < WARMUP or (t - WARMUP) % _horizon(h, length) == 0 for h in HORIZONS],
-                device=device,
-            ).repeat_interleave(b)
+            use_true = torch.cat(
+                [
+                    u if isinstance(u, torch.Tensor) else torch.full((b,), u, device=device)
+                    for u in _use_true(t, length, prime)
+                ]
+            )
             step_in = inputs[:, t].clone()
             if t > 0:
                 x_in = torch.where(use_true[:, None], true_x[:, t], x_hat)
@@ -98,9 +116,10 @@ def rollouts(
         m = norm.decode_mass(mass).cpu().numpy()
         for k, h in enumerate(HORIZONS):
             for row, i in enumerate(index):
-                steps = int(seqs.lengths[i]) - 1
+                n_samples = int(seqs.lengths[i])
+                first = free_from(h, n_samples)
                 truth = seqs.obs[seqs.offsets[i] : seqs.offsets[i + 1]].numpy()
-                pred = np.concatenate([truth[: WARMUP + 1], obs[k * b + row, WARMUP:steps]])
+                pred = np.concatenate([truth[:first], obs[k * b + row, first - 1 : n_samples - 1]])
                 preds[h].append(pred)
             masses[h].append(m[k * b : (k + 1) * b])
     return {"pred": preds, "mass": {h: np.concatenate(v) for h, v in masses.items()}}
@@ -149,7 +168,7 @@ def metrics(seqs: Sequences, result: dict, preset_target_mape: float | None = No
     for h in HORIZONS:
         err = np.concatenate(
             [
-                p[WARMUP + 1 :] - x[WARMUP + 1 :]
+                p[free_from(h, len(x)) :] - x[free_from(h, len(x)) :]
                 for p, x in zip(result["pred"][h], truth, strict=True)
             ]
         )
@@ -236,7 +255,7 @@ def format_metrics(m: dict) -> str:
 
 
 def plot_horizons(seqs: Sequences, result: dict, position: int, path) -> None:
-    """Fig. 11: the six signals of one filling, true and at the three horizons."""
+    """Fig. 11: the six signals of one filling, true and at each horizon."""
     import matplotlib
 
     matplotlib.use("Agg")

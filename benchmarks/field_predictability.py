@@ -1,0 +1,252 @@
+"""How predictable the field is: the least error any world model can have, h = 1 and h = dream.
+
+The field is stochastic (granular force noise, rock contacts, sensor noise), so even a perfect
+world model misses the recorded signals by some amount. This measures that amount by running
+copies of the field ("twins") from the same state with fresh random numbers:
+
+- one step (h = 1): at every loading step of N fillings the field is copied K times and each
+  copy takes the same command. The spread of the K next observations is what even a predictor
+  knowing the machine's and the pile's whole state could not foresee: the floor of the h = 1
+  RMSE. A second figure estimates the floor for a predictor that sees the state only through
+  the sensors (a Kalman filter on the granular process, see `sensor_limited_floor`).
+- free running (h = dream): at the point where a dream starts (after the first 10 % of the
+  filling, §4.3.2) the field is copied K times and each copy replays the recorded commands to
+  the end. The RMSE of the copies' mean against the recording is the floor of a deterministic
+  free-running prediction (as eval-wm's κ = 0 rollouts), that of one copy is what a perfect
+  stochastic dream would score. Scored while the recording and all copies are still loading.
+
+Both are printed in signal units and relative to the signals' spread (their std over the
+loading samples, as `eval-wm` computes it), beside a world model's errors when `--metrics`
+names an `eval-wm` metrics.json.
+
+    python benchmarks/field_predictability.py [--fills 20] [--twins 8] [--metrics FILE]
+        [--json FILE]
+
+It drives the `validation` machine with operator op-v on gravel-0-64, as the validation set of
+the data sets issue does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+import dreamfill.field.cycle as cycle
+from dreamfill.field.machines import MACHINES
+from dreamfill.field.operators import make_controller
+from dreamfill.field.pile import make_piles
+from dreamfill.field.sim import GRAIN_TAU, LOADING, SENSOR_REL, SENSOR_STD, Field
+from dreamfill.signals import DT, OBSERVATIONS, prime_length
+
+
+class TwinField(Field):
+    """A Field that measures the one-step floor and keeps copies of itself at chosen steps."""
+
+    twins = 8
+    seed = 0
+    one_step = True
+    snap_at: dict[int, list[int]] = {}
+
+    def start(self) -> None:
+        self.floor_sq, self.sensor_sq, self.floor_n = 0.0, 0.0, 0
+        self.loading_obs: list[np.ndarray] = []
+        self.snaps: dict[int, Field] = {}
+        self.steps = 0
+
+    def copy(self) -> TwinField:
+        """A deep copy of the state (tables shared, they never change; no records or copies)."""
+        memo = {id(self.machine): self.machine, id(self.g): self.g}
+        memo[id(self.fee_tables)] = self.fee_tables
+        memo[id(self.snaps)], memo[id(self.loading_obs)] = {}, []
+        return copy.deepcopy(self, memo)
+
+    def twin(self, *key: int) -> TwinField:
+        """A copy with its own random numbers."""
+        out = self.copy()
+        out.rngs = [np.random.default_rng([self.seed, *key, i]) for i in range(self.n)]
+        out._draw_noise()
+        return out
+
+    def step(self, u_loading=None):
+        for i in self.snap_at.get(self.steps, []):
+            self.snaps[i] = self.copy()
+        loading = self.phase == LOADING
+        if self.one_step and loading.any():
+            outs = np.stack(
+                [
+                    Field.step(self.twin(self.steps, j), u_loading).astype(np.float64)
+                    for j in range(self.twins)
+                ]
+            )  # [K, N, 6]
+            still = loading & (self.phase == LOADING)
+            self.floor_sq += outs.var(axis=0, ddof=1)[still].sum(axis=0)
+            sensor = SENSOR_STD + SENSOR_REL * np.abs(self.true_signals()[still])
+            self.sensor_sq += (sensor**2).sum(axis=0)
+            self.floor_n += int(still.sum())
+            self.loading_obs.append(outs[0][still])
+        self.steps += 1
+        return Field.step(self, u_loading)
+
+
+def sensor_limited_floor(floor: np.ndarray, sensor: np.ndarray) -> np.ndarray:
+    """The one-step floor for a predictor that sees the state only through the noisy sensors.
+
+    Splits the full-state floor² into white sensor noise (r) and the innovation of a hidden
+    AR(1) disturbance (q², the granular noise, correlation time GRAIN_TAU), and returns the
+    one-step measurement prediction error of the optimal (Kalman) filter for that pair:
+    √(P + r) with P = ρ²·P·r/(P + r) + q². An estimate: it treats all that is not sensor noise
+    as the granular process, though rock contacts are another hidden state.
+    """
+    rho2 = np.exp(-2.0 * DT / GRAIN_TAU)
+    r = sensor**2
+    q2 = np.maximum(floor**2 - r, 0.0)
+    p = q2.copy()
+    for _ in range(500):
+        p = rho2 * p * r / np.maximum(p + r, 1e-30) + q2
+    return np.sqrt(p + r)
+
+
+def run_cycles(n: int, seed: int) -> tuple[list, TwinField]:
+    """The validation machine and op-v on n fresh gravel-0-64 piles, through a TwinField."""
+    made: list[TwinField] = []
+
+    def make(*a, **kw):
+        f = TwinField(*a, **kw)
+        f.start()
+        made.append(f)
+        return f
+
+    original, cycle.Field = cycle.Field, make  # simulate_cycles builds its Field by this name
+    try:
+        ss = np.random.SeedSequence([seed, 0xF1])
+        piles = make_piles(["gravel-0-64"] * n, seed=ss.spawn(1)[0])
+        ctrls = [make_controller("op-v", seed=i) for i in range(n)]
+        records, _ = cycle.simulate_cycles(
+            MACHINES["validation"], piles, ctrls, seed=ss.spawn(1)[0]
+        )
+    finally:
+        cycle.Field = original
+    return records, made[0]
+
+
+def free_running(records: list, snaps: dict[int, Field], twins: int, seed: int) -> np.ndarray:
+    """Squared errors [twin-mean, one twin] × 6 summed, and the scored-sample count."""
+    n = len(records)
+    steps = max(len(r.t) for r in records)
+    acts = np.zeros((steps + 1, n, 3))
+    for i, r in enumerate(records):
+        acts[: len(r.act), i] = r.act
+    sums, count = np.zeros((2, 6)), 0
+    for i, snap in snaps.items():
+        r = records[i]
+        k0 = r.penetration_index + prime_length(r.exit_index - r.penetration_index + 1)
+        copies = []
+        for j in range(twins):
+            f = TwinField.twin(snap, 10_000 + i, j)
+            f.one_step, f.snap_at = False, {}
+            obs = []
+            for k in range(k0, r.exit_index):
+                if f.phase[i] != LOADING:
+                    break
+                obs.append(Field.step(f, acts[k]).astype(np.float64)[i])
+            copies.append(np.array(obs).reshape(-1, 6))
+        length = min(len(c) for c in copies)
+        if length == 0:
+            continue
+        stack = np.stack([c[:length] for c in copies])  # [K, L, 6]
+        truth = r.obs[k0 + 1 : k0 + 1 + length].astype(np.float64)
+        sums[0] += ((stack.mean(0) - truth) ** 2).sum(0)
+        sums[1] += ((stack[0] - truth) ** 2).sum(0)
+        count += length
+    return sums, count
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--fills", type=int, default=20, help="fillings (one batch)")
+    p.add_argument("--twins", type=int, default=8, help="copies per step / per dream start")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--metrics", type=Path, help="an eval-wm metrics.json to compare with")
+    p.add_argument("--json", type=Path, help="write the results here")
+    args = p.parse_args()
+    TwinField.twins, TwinField.seed = args.twins, args.seed
+    t0 = time.perf_counter()
+
+    # Pass 1: the recordings and the one-step floor.
+    TwinField.one_step, TwinField.snap_at = True, {}
+    records, field = run_cycles(args.fills, args.seed)
+    floor = np.sqrt(field.floor_sq / field.floor_n)
+    sensor = np.sqrt(field.sensor_sq / field.floor_n)
+    seen = sensor_limited_floor(floor, sensor)
+    spread = np.concatenate(field.loading_obs).std(axis=0)
+    # Pass 2: the same cycles again (same seeds, same trajectories), copied where dreams start.
+    snap_at: dict[int, list[int]] = {}
+    for i, r in enumerate(records):
+        if r.exit_index > r.penetration_index:
+            k0 = r.penetration_index + prime_length(r.exit_index - r.penetration_index + 1)
+            snap_at.setdefault(k0, []).append(i)
+    TwinField.one_step, TwinField.snap_at = False, snap_at
+    again, field2 = run_cycles(args.fills, args.seed)
+    assert all(np.array_equal(a.obs, b.obs) for a, b in zip(records, again, strict=True))
+    sums, count = free_running(records, field2.snaps, args.twins, args.seed)
+    mean_rmse = np.sqrt(sums[0] / count / (1.0 + 1.0 / args.twins))  # K copies' mean: σ²(1+1/K)
+    one_rmse = np.sqrt(sums[1] / count)
+
+    def table(values: np.ndarray) -> dict:
+        return dict(zip(OBSERVATIONS, values.tolist(), strict=True))
+
+    result: dict = {
+        "fills": args.fills,
+        "twins": args.twins,
+        "seconds": time.perf_counter() - t0,
+        "spread": table(spread),
+        "h1": {
+            "loading_steps": field.floor_n,
+            "floor": table(floor),
+            "floor_rel": table(floor / spread),
+            "sensor_noise": table(sensor),
+            "sensor_limited_floor": table(seen),
+            "sensor_limited_floor_rel": table(seen / spread),
+        },
+        "dream": {
+            "scored_steps": count,
+            "mean_floor": table(mean_rmse),
+            "mean_floor_rel": table(mean_rmse / spread),
+            "one_copy": table(one_rmse),
+            "one_copy_rel": table(one_rmse / spread),
+        },
+    }
+    metrics = json.loads(args.metrics.read_text()) if args.metrics is not None else None
+    print(
+        f"field predictability: {args.fills} fillings, {args.twins} copies "
+        f"({result['seconds']:.0f} s); relative to each signal's spread"
+    )
+    head = f"{'signal':<11}{'h=1 floor':>10}{'via sensors':>12}{'dream floor':>12}{'one copy':>9}"
+    if metrics is not None:
+        head += f"{'model h=1':>11}{'model dream':>12}"
+    print(head)
+    for k in OBSERVATIONS:
+        line = (
+            f"{k:<11}{result['h1']['floor_rel'][k]:>10.3f}"
+            f"{result['h1']['sensor_limited_floor_rel'][k]:>12.3f}"
+            f"{result['dream']['mean_floor_rel'][k]:>12.3f}{result['dream']['one_copy_rel'][k]:>9.3f}"
+        )
+        if metrics is not None:
+            hz = metrics["horizons"]
+            line += f"{hz['1']['rmse_rel'][k]:>11.3f}"
+            line += f"{hz['dream']['rmse_rel'][k]:>12.3f}" if "dream" in hz else f"{'-':>12}"
+        print(line)
+    if args.json is not None:
+        tmp = args.json.with_name(f".{args.json.name}.tmp")
+        tmp.write_text(json.dumps(result, indent=2))
+        tmp.replace(args.json)
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
