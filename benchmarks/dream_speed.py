@@ -320,15 +320,13 @@ def main() -> None:
                 )
     if "float32" in result:
         result["batched"] = {n: v["agent_steps_per_s"] for n, v in result["float32"].items()}
-    for compiled in (False, True) if args.compile else (False,):
-        if args.agreement_dreams <= 0:
-            break
-        kwargs = {k: v for k, v in base.items() if k != "seed"} | {"compile": compiled}
-        key = "agreement_compiled" if compiled else "agreement"
-        result[key] = a = agreement(kwargs, args.agreement_dreams, args.agreement_seeds)
+    # Eager only: the compiled dream computes the same within 1e-5 (tests/test_dream.py).
+    if args.agreement_dreams > 0:
+        kwargs = {k: v for k, v in base.items() if k != "seed"}
+        result["agreement"] = a = agreement(kwargs, args.agreement_dreams, args.agreement_seeds)
         f32, bf16 = a["means"]["float32"], a["means"]["bfloat16"]
         print(
-            f"{key}: bf16 vs float32 over {args.agreement_seeds} x {args.agreement_dreams} "
+            f"agreement: bf16 vs float32 over {args.agreement_seeds} x {args.agreement_dreams} "
             f"dreams: mean mass {f32['mean_final_mass_kg']:.0f} vs "
             f"{bf16['mean_final_mass_kg']:.0f} kg ({a['mass_rel_diff']:.2%}), mean length "
             f"{f32['mean_episode_steps']:.2f} vs {bf16['mean_episode_steps']:.2f} agent steps "
