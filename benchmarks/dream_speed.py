@@ -237,6 +237,8 @@ def main() -> None:
     p.add_argument("--agreement-dreams", type=int, default=1000, help="0 to skip the check")
     p.add_argument("--agreement-seeds", type=int, default=4, help="seed sets of those dreams")
     args = p.parse_args()
+    if args.agreement_seeds < 1:
+        raise SystemExit(f"--agreement-seeds must be >= 1, got {args.agreement_seeds}")
     if args.json is not None and args.json.exists():
         raise SystemExit(f"{args.json} exists; choose another file or remove it first")
     if (args.model is None) != (args.data is None):

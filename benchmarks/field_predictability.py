@@ -47,12 +47,10 @@ from dreamfill.signals import DT, OBSERVATIONS, prime_length
 class TwinField(Field):
     """A Field that measures the one-step floor and keeps copies of itself at chosen steps."""
 
-    twins = 8
-    seed = 0
-    one_step = True
-    snap_at: dict[int, list[int]] = {}
-
-    def start(self) -> None:
+    def start(self, twins: int, seed: int, one_step: bool, snap_at: dict[int, list[int]]) -> None:
+        """K copies per step (`one_step`), random numbers from `seed`; at step k keep a copy
+        for each machine in `snap_at[k]`."""
+        self.twins, self.seed, self.one_step, self.snap_at = twins, seed, one_step, snap_at
         self.floor_sq, self.sensor_sq, self.floor_n = 0.0, 0.0, 0
         self.loading_obs: list[np.ndarray] = []
         self.snaps: dict[int, Field] = {}
@@ -111,13 +109,15 @@ def sensor_limited_floor(floor: np.ndarray, sensor: np.ndarray) -> np.ndarray:
     return np.sqrt(p + r)
 
 
-def run_cycles(n: int, seed: int) -> tuple[list, TwinField]:
+def run_cycles(
+    n: int, seed: int, twins: int, one_step: bool, snap_at: dict[int, list[int]]
+) -> tuple[list, TwinField]:
     """The validation machine and op-v on n fresh gravel-0-64 piles, through a TwinField."""
     made: list[TwinField] = []
 
     def make(*a, **kw):
         f = TwinField(*a, **kw)
-        f.start()
+        f.start(twins, seed, one_step, snap_at)
         made.append(f)
         return f
 
@@ -134,8 +134,8 @@ def run_cycles(n: int, seed: int) -> tuple[list, TwinField]:
     return records, made[0]
 
 
-def free_running(records: list, snaps: dict[int, Field], twins: int, seed: int) -> np.ndarray:
-    """Squared errors [twin-mean, one twin] × 6 summed, and the scored-sample count."""
+def free_running(records: list, snaps: dict[int, TwinField], twins: int) -> tuple[np.ndarray, int]:
+    """Squared errors [2, 6] (the copies' mean, one copy) summed, and the scored-sample count."""
     n = len(records)
     steps = max(len(r.t) for r in records)
     acts = np.zeros((steps + 1, n, 3))
@@ -147,8 +147,7 @@ def free_running(records: list, snaps: dict[int, Field], twins: int, seed: int) 
         k0 = r.penetration_index + prime_length(r.exit_index - r.penetration_index + 1)
         copies = []
         for j in range(twins):
-            f = TwinField.twin(snap, 10_000 + i, j)
-            f.one_step, f.snap_at = False, {}
+            f = snap.twin(10_000 + i, j)
             obs = []
             for k in range(k0, r.exit_index):
                 if f.phase[i] != LOADING:
@@ -166,6 +165,25 @@ def free_running(records: list, snaps: dict[int, Field], twins: int, seed: int) 
     return sums, count
 
 
+def read_metrics(path: Path) -> dict:
+    """An eval-wm metrics.json, or a clear exit naming what is missing."""
+    try:
+        metrics = json.loads(path.read_text())
+        for h in ("1", "dream"):
+            rel = metrics["horizons"][h]["rmse_rel"]
+            missing = [k for k in OBSERVATIONS if k not in rel]
+            if missing:
+                raise KeyError(f"horizons.{h}.rmse_rel.{missing[0]}")
+    except (OSError, ValueError) as err:
+        raise SystemExit(f"--metrics {path}: cannot read it as JSON ({err})") from err
+    except (KeyError, TypeError) as err:
+        raise SystemExit(
+            f"--metrics {path}: missing {err}; expected an eval-wm metrics.json with "
+            "horizons '1' and 'dream' (rerun eval-wm)"
+        ) from err
+    return metrics
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--fills", type=int, default=20, help="fillings (one batch)")
@@ -174,12 +192,13 @@ def main() -> None:
     p.add_argument("--metrics", type=Path, help="an eval-wm metrics.json to compare with")
     p.add_argument("--json", type=Path, help="write the results here")
     args = p.parse_args()
-    TwinField.twins, TwinField.seed = args.twins, args.seed
+    if args.fills < 1 or args.twins < 2:
+        raise SystemExit(f"--fills must be >= 1 and --twins >= 2, got {args.fills}, {args.twins}")
+    metrics = read_metrics(args.metrics) if args.metrics is not None else None
     t0 = time.perf_counter()
 
     # Pass 1: the recordings and the one-step floor.
-    TwinField.one_step, TwinField.snap_at = True, {}
-    records, field = run_cycles(args.fills, args.seed)
+    records, field = run_cycles(args.fills, args.seed, args.twins, True, {})
     floor = np.sqrt(field.floor_sq / field.floor_n)
     sensor = np.sqrt(field.sensor_sq / field.floor_n)
     seen = sensor_limited_floor(floor, sensor)
@@ -190,10 +209,10 @@ def main() -> None:
         if r.exit_index > r.penetration_index:
             k0 = r.penetration_index + prime_length(r.exit_index - r.penetration_index + 1)
             snap_at.setdefault(k0, []).append(i)
-    TwinField.one_step, TwinField.snap_at = False, snap_at
-    again, field2 = run_cycles(args.fills, args.seed)
-    assert all(np.array_equal(a.obs, b.obs) for a, b in zip(records, again, strict=True))
-    sums, count = free_running(records, field2.snaps, args.twins, args.seed)
+    again, field2 = run_cycles(args.fills, args.seed, args.twins, False, snap_at)
+    if not all(np.array_equal(a.obs, b.obs) for a, b in zip(records, again, strict=True)):
+        raise RuntimeError("the field did not repeat its cycles with the same seeds")
+    sums, count = free_running(records, field2.snaps, args.twins)
     mean_rmse = np.sqrt(sums[0] / count / (1.0 + 1.0 / args.twins))  # K copies' mean: σ²(1+1/K)
     one_rmse = np.sqrt(sums[1] / count)
 
@@ -221,7 +240,6 @@ def main() -> None:
             "one_copy_rel": table(one_rmse / spread),
         },
     }
-    metrics = json.loads(args.metrics.read_text()) if args.metrics is not None else None
     print(
         f"field predictability: {args.fills} fillings, {args.twins} copies "
         f"({result['seconds']:.0f} s); relative to each signal's spread"
@@ -238,8 +256,7 @@ def main() -> None:
         )
         if metrics is not None:
             hz = metrics["horizons"]
-            line += f"{hz['1']['rmse_rel'][k]:>11.3f}"
-            line += f"{hz['dream']['rmse_rel'][k]:>12.3f}" if "dream" in hz else f"{'-':>12}"
+            line += f"{hz['1']['rmse_rel'][k]:>11.3f}{hz['dream']['rmse_rel'][k]:>12.3f}"
         print(line)
     if args.json is not None:
         tmp = args.json.with_name(f".{args.json.name}.tmp")

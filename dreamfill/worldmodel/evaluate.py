@@ -48,16 +48,18 @@ def free_from(h: str, n_samples: int) -> int:
     return prime_length(n_samples) + 1 if h == "dream" else WARMUP + 1
 
 
-def _use_true(t: int, length: int, prime: torch.Tensor) -> list[torch.Tensor | bool]:
-    """Per horizon: whether the input at step t is the true observation."""
-    out: list[torch.Tensor | bool] = []
+def _use_true(t: int, length: int, prime: torch.Tensor) -> torch.Tensor:
+    """[H·B] whether each horizon's input at step t is the true observation (horizon-major);
+    `prime` [B] holds each filling's priming samples (the dream horizon's true part)."""
+    rows = []
     for h in HORIZONS:
         if h == "dream":
-            out.append(t < prime)
+            rows.append(t < prime)
         else:
             every = length if h == "T" else int(h)
-            out.append(t < WARMUP or (t - WARMUP) % every == 0)
-    return out
+            true = t < WARMUP or (t - WARMUP) % every == 0
+            rows.append(torch.full(prime.shape, true, dtype=torch.bool, device=prime.device))
+    return torch.cat(rows)
 
 
 @torch.no_grad()
@@ -96,12 +98,7 @@ def rollouts(
         last = batch.last.repeat(nh)
         prime = torch.tensor([prime_length(int(seqs.lengths[i])) for i in index], device=device)
         for t in range(length):
-            use_true = torch.cat(
-                [
-                    u if isinstance(u, torch.Tensor) else torch.full((b,), u, device=device)
-                    for u in _use_true(t, length, prime)
-                ]
-            )
+            use_true = _use_true(t, length, prime)
             step_in = inputs[:, t].clone()
             if t > 0:
                 x_in = torch.where(use_true[:, None], true_x[:, t], x_hat)

@@ -28,7 +28,7 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # (held-out mass NLL 1.17 nats, MAPE equal to predicting the mean); 100 gave 0.90.
     # input_noise stays 0: on the quick data 0.05 lowered the free-running tilt error (h = T,
     # 1.77 → 1.10 of the spread) but doubled the wheel speed's (2.6 → 5.0); 0.15 was worse on
-    # 5 of 6 one-step errors and on mass MAPE (3.5 → 8.7 %).
+    # all 6 one-step errors and on mass MAPE (3.5 → 8.7 %).
     "quick": TrainConfig(batch_size=16, lr=3e-3, max_epochs=40, patience=6, mass_weight=100.0),
 }
 
