@@ -13,10 +13,10 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from dreamfill.field.cycle import CycleRecord, simulate_cycles
-from dreamfill.field.machines import MACHINES
+from dreamfill.field.machines import MACHINES, Machine
 from dreamfill.field.materials import MATERIALS
 from dreamfill.field.operators import OPERATORS, REFERENCE_POLICIES, make_controller
-from dreamfill.signals import FILTER_MAX_TIME, FILTER_MIN_MASS, W1
+from dreamfill.signals import DT, FILTER_MAX_TIME, FILTER_MIN_MASS, OBSERVATIONS, W1
 
 
 @dataclass(frozen=True)
@@ -35,8 +35,13 @@ class CalibrationConfig:
     """Controllers: operator names, `random`, `push-no-lift`."""
 
 
-def summarise(records: Sequence[CycleRecord]) -> dict[str, float]:
-    """Medians, IQRs and rates of a set of fillings."""
+def summarise(records: Sequence[CycleRecord], machine: Machine | None = None) -> dict[str, float]:
+    """Medians, IQRs and rates of a set of fillings.
+
+    With `machine`: also the share of loading samples with f_lift at relief (≥ 98 % of the
+    relief force), and how the machine slows after penetration (median of the wheel speed
+    0.5–1.5 s after penetration over the speed at penetration).
+    """
     mass = np.array([r.mass_weighed for r in records])
     time = np.array([r.loading_time for r in records])
     success = np.array([r.success for r in records])
@@ -53,6 +58,23 @@ def summarise(records: Sequence[CycleRecord]) -> dict[str, float]:
         "score": float(np.mean(success * np.minimum(mass / W1, 1.0))),
         "peak_f_lift": float(np.median([r.peak_f_lift for r in records])),
         "peak_f_tilt": float(np.median([r.peak_f_tilt for r in records])),
+        "peak_power": float(np.max([r.peak_power for r in records])),
+        **({} if machine is None else _loading_signals(records, machine)),
+    }
+
+
+def _loading_signals(records: Sequence[CycleRecord], machine: Machine) -> dict[str, float]:
+    f_lift, v = OBSERVATIONS.index("f_lift"), OBSERVATIONS.index("v")
+    loading = [r.obs[r.loading] for r in records if r.exit_index > r.penetration_index]
+    if not loading:
+        return {"relief_share": float("nan"), "slowdown": float("nan")}
+    at_relief = np.concatenate([o[:, f_lift] >= 0.98 * machine.lift_force_max for o in loading])
+    after = round(0.5 / DT), round(1.5 / DT)
+    slow = [o[after[0] : after[1], v].mean() / max(float(o[0, v]), 0.1)
+            for o in loading if len(o) > after[1]]  # fmt: skip
+    return {
+        "relief_share": float(at_relief.mean()),
+        "slowdown": float(np.median(slow)) if slow else float("nan"),
     }
 
 
@@ -78,7 +100,7 @@ def calibrate(config: CalibrationConfig, progress: bool = False) -> dict:
         for p in config.policies:
             mine = [r for r, n in zip(records, names, strict=True) if n == p]
             rows.append({"policy": p, "material": material, "machine": config.machine,
-                         **summarise(mine)})  # fmt: skip
+                         **summarise(mine, machine)})  # fmt: skip
     return {"config": asdict(config), "rows": rows, "targets": targets(rows)}
 
 
@@ -118,6 +140,22 @@ def targets(rows: list[dict]) -> list[dict]:
         add("operators: f_lift rises to hundreds of kN in the pile",
             all(v >= 200 for v in lift.values()),
             f"median peak {min(lift.values()):.0f}-{max(lift.values()):.0f} kN")  # fmt: skip
+        relief = [r["relief_share"] for r in rows if r["policy"] in ops and "relief_share" in r]
+        if relief:
+            share = float(np.nanmean(relief))
+            add("operators: f_lift at relief in < 20 % of loading samples", share < 0.2,
+                f"{share:.1%} of loading samples")  # fmt: skip
+        slow = per("slowdown", ops, mats) if all("slowdown" in r for r in rows) else {}
+        if slow:
+            add("the machine slows after penetration (wheel speed 0.5-1.5 s later < 70 %)",
+                all(v < 0.7 for v in slow.values()),
+                f"speed ratio {min(slow.values()):.2f}-{max(slow.values()):.2f}")  # fmt: skip
+        power = max(r["peak_power"] for r in rows)
+        machine = MACHINES.get(rows[0]["machine"])
+        if machine is not None:
+            rated = machine.engine_power
+            add("drive + hydraulic power never above the rated engine power",
+                power <= rated * (1 + 1e-9), f"peak {power:.1f} kW of {rated:.0f} kW")  # fmt: skip
         rocks = [m for m in mats if m.startswith("blasted-rock")]
         if "sand-0-4" in mats and rocks:
             sm, st = (

@@ -51,6 +51,10 @@ class CycleRecord:
     """Highest measured f_lift during loading [kN]."""
     peak_f_tilt: float
     """Highest measured f_tilt during loading [kN]."""
+    peak_power: float = 0.0
+    """Highest drive + hydraulic power during loading [kW] (never above the rated power)."""
+    min_engine_speed: float = 0.0
+    """Lowest engine speed during loading [rpm] (how far the engine lugged down)."""
 
     @property
     def loading(self) -> slice:
@@ -111,6 +115,8 @@ def simulate_cycles(
         steps = tqdm(steps, desc="field cycles", unit="step", leave=False)
     k = 0
     u = np.zeros((n, 3))
+    peak_power = np.zeros(n)
+    min_speed = np.full(n, np.inf)
     for k in steps:
         obs, phase = field.obs, field.phase.copy()
         if (phase == DONE).all():
@@ -129,6 +135,8 @@ def simulate_cycles(
         obs_log[k], phase_log[k] = obs, phase
         field.step(u)
         act_log[k] = field.last_cmd
+        peak_power = np.where(loading, np.maximum(peak_power, field.power()), peak_power)
+        min_speed = np.where(loading, np.minimum(min_speed, field.engine_speed()), min_speed)
     else:
         k = max_steps
     # a machine still going at max_time is stopped where it is
@@ -164,6 +172,8 @@ def simulate_cycles(
                 controller=str(getattr(controllers[i], "name", type(controllers[i]).__name__)),
                 peak_f_lift=float(field.peak_f[i, 0]),
                 peak_f_tilt=float(field.peak_f[i, 1]),
+                peak_power=float(1e-3 * peak_power[i]),
+                min_engine_speed=float(min_speed[i]) if np.isfinite(min_speed[i]) else 0.0,
             )
         )
     after = field.piles_now()

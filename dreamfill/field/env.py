@@ -22,7 +22,9 @@ class FieldEnv(gym.Env):
     penetration threshold. `step(a)` holds `a` for `action_repeat` samples of 15 ms (15 gives
     the agent's 225 ms). Terminal at the exit tilt angle with reward min(m / w1, 1) (m the mass
     weighed after the exit) or when stuck (reward 0); truncated at 22.5 s of loading.
-    `info`: `mass` [kg] weighed, `loading_time` [s], `success`, `outcome`.
+    `info` at the end: `mass` [kg] weighed, `loading_time` [s], `success`, `outcome`; at every
+    step: `engine_speed` [rpm], `p_drive` and `p_hyd` [kW] (the engine's power to the drive and
+    the pumps; truth the machine does not measure, never part of the observation).
     """
 
     metadata = {"render_modes": []}
@@ -77,8 +79,13 @@ class FieldEnv(gym.Env):
             if field.phase[0] != LOADING:
                 break
         obs = field.obs[0].copy()
+        engine = {
+            "engine_speed": float(field.engine_speed()[0]),
+            "p_drive": float(1e-3 * field.p_drive[0]),
+            "p_hyd": float(1e-3 * field.p_hyd[0]),
+        }
         if field.phase[0] == LOADING:
-            return obs, 0.0, False, False, {}
+            return obs, 0.0, False, False, engine
         while field.phase[0] != DONE:  # exit phase: tilt back, back out, weigh
             field.step()
         after = field.piles_now()
@@ -86,6 +93,7 @@ class FieldEnv(gym.Env):
         outcome = OUTCOMES[field.outcome[0]]
         mass = float(field.mass_weighed[0])
         info = {
+            **engine,
             "mass": mass,
             "loading_time": float(field.loading_time[0]),
             "success": outcome == "filled",

@@ -43,6 +43,16 @@ MACHINE_SPECS: dict[str, FieldSpec] = {
     "lift_force_max": FieldSpec("kN", 10.0, 5_000.0),
     "tilt_force_max": FieldSpec("kN", 10.0, 5_000.0),
     "weigh_error": FieldSpec("1", 0.0, 0.05),
+    "engine_power": FieldSpec("kW", 10.0, 2_000.0),
+    "rated_speed": FieldSpec("rpm", 1_000.0, 3_500.0),
+    "idle_speed": FieldSpec("rpm", 400.0, 1_500.0),
+    "peak_torque_speed": FieldSpec("rpm", 600.0, 3_000.0),
+    "torque_rise": FieldSpec("1", 0.0, 0.6),
+    "engine_inertia": FieldSpec("kg m2", 0.2, 50.0),
+    "converter_power": FieldSpec("kW", 5.0, 2_000.0),
+    "hydraulic_efficiency": FieldSpec("1", 0.3, 1.0),
+    "front_axle": FieldSpec("m", 0.5, 6.0),
+    "axle_load_front": FieldSpec("1", 0.2, 0.8),
 }
 ARM_SPEC = FieldSpec("m", 0.05, 3.0)
 
@@ -105,6 +115,29 @@ class Machine:
     """Tilt cylinder force at relief pressure [kN]."""
     weigh_error: float
     """Standard deviation of the weighing system's relative error (clipped at 2 σ)."""
+    engine_power: float = 200.0
+    """Rated engine power [kW] at `rated_speed`; drive + hydraulics never take more."""
+    rated_speed: float = 1_800.0
+    """Rated engine speed [rpm]: full throttle demands it; pump flow is full there."""
+    idle_speed: float = 800.0
+    """Low idle [rpm]: zero throttle demands it (pump flow idle/rated of full)."""
+    peak_torque_speed: float = 1_300.0
+    """Engine speed of the peak torque [rpm]."""
+    torque_rise: float = 0.25
+    """Peak torque / rated torque − 1 (the torque curve rises linearly from idle and rated
+    torque to it); the power the curve gives is capped at `engine_power` everywhere."""
+    engine_inertia: float = 3.0
+    """Engine, converter impeller and pump drive inertia [kg m²] (how fast the engine lugs)."""
+    converter_power: float = 160.0
+    """Power the torque converter absorbs at stall at rated speed [kW]; it absorbs ∝ speed³."""
+    hydraulic_efficiency: float = 0.8
+    """Cylinder power / pump shaft power."""
+    front_axle: float = 2.3
+    """Horizontal distance [m] from the cutting edge (bucket flat, boom down) back to the
+    front of the front tyres: the tyres cannot drive into the pile."""
+    axle_load_front: float = 0.45
+    """Share of the empty machine's weight on the front axle (grade resistance of the tyres
+    climbing the pile's foot)."""
     lift_arm: ArmTable = ((0.0, 0.90), (20.0, 0.98), (45.0, 0.90), (90.0, 0.60))
     """Lift cylinder moment arm r(theta_lift) as (deg, m) points, interpolated linearly."""
     tilt_arm: ArmTable = ((-60.0, 0.36), (0.0, 0.50), (40.0, 0.54), (90.0, 0.36))
@@ -123,6 +156,25 @@ class Machine:
             raise ConfigError(f"{path}: field 'name' is {name!r}; expected a non-empty string")
         if values["tilt_min"] >= values["tilt_max"]:
             raise ConfigError(f"{path}: field 'tilt_min' must be below 'tilt_max'")
+        if not values["idle_speed"] < values["peak_torque_speed"] < values["rated_speed"]:
+            raise ConfigError(
+                f"{path}: fields 'idle_speed' < 'peak_torque_speed' < 'rated_speed' expected, got "
+                f"{values['idle_speed']:g}, {values['peak_torque_speed']:g}, "
+                f"{values['rated_speed']:g} rpm"
+            )
+        # the converter turns at most its input power into rim power (F_stall·v_max/4 at best)
+        rim_peak = values["tractive_force"] * values["v_max"] / 4.0
+        if rim_peak > values["converter_power"]:
+            raise ConfigError(
+                f"{path}: 'tractive_force' × 'v_max' / 4 = {rim_peak:g} kW exceeds "
+                f"'converter_power' {values['converter_power']:g} kW; a converter cannot put out "
+                "more power than it takes in"
+            )
+        if values["converter_power"] > values["engine_power"]:
+            raise ConfigError(
+                f"{path}: 'converter_power' {values['converter_power']:g} kW exceeds "
+                f"'engine_power' {values['engine_power']:g} kW"
+            )
         return cls(name=name, **values)
 
     def to_toml(self) -> str:
@@ -157,8 +209,9 @@ def _arm_table(path: Path, name: str, value: Any) -> ArmTable:
     return table
 
 
-# [est] from Liebherr data sheets where public (mass, bucket, tractive force), the rest chosen
-# to give the behaviour of FIELD.md's targets; `validation` differs in hydraulics and bucket.
+# [est] from Liebherr data sheets where public (mass, bucket, tractive force, engine power: about
+# 200 kW for the 24 t class, 250 kW for the 33 t class), the rest chosen to give the behaviour
+# of FIELD.md's targets; `validation` differs in hydraulics, engine and bucket.
 MACHINES: dict[str, Machine] = {
     "L576": Machine(
         name="L576",
@@ -188,6 +241,14 @@ MACHINES: dict[str, Machine] = {
         lift_force_max=900.0,
         tilt_force_max=550.0,
         weigh_error=0.01,
+        engine_power=200.0,
+        rated_speed=1_800.0,
+        idle_speed=800.0,
+        peak_torque_speed=1_300.0,
+        torque_rise=0.25,
+        engine_inertia=3.0,
+        converter_power=160.0,
+        front_axle=2.3,
     ),
     "L586": Machine(
         name="L586",
@@ -217,6 +278,14 @@ MACHINES: dict[str, Machine] = {
         lift_force_max=1_150.0,
         tilt_force_max=700.0,
         weigh_error=0.01,
+        engine_power=250.0,
+        rated_speed=1_800.0,
+        idle_speed=800.0,
+        peak_torque_speed=1_300.0,
+        torque_rise=0.25,
+        engine_inertia=4.0,
+        converter_power=200.0,
+        front_axle=2.5,
     ),
     "validation": Machine(
         name="validation",
@@ -246,6 +315,14 @@ MACHINES: dict[str, Machine] = {
         lift_force_max=820.0,
         tilt_force_max=500.0,
         weigh_error=0.015,
+        engine_power=190.0,
+        rated_speed=1_900.0,
+        idle_speed=850.0,
+        peak_torque_speed=1_400.0,
+        torque_rise=0.2,
+        engine_inertia=2.8,
+        converter_power=150.0,
+        front_axle=2.2,
         lift_arm=((0.0, 0.86), (25.0, 0.95), (50.0, 0.86), (90.0, 0.58)),
         tilt_arm=((-60.0, 0.34), (0.0, 0.48), (35.0, 0.52), (90.0, 0.34)),
     ),

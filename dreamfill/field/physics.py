@@ -14,6 +14,8 @@ from dreamfill.field.machines import Machine
 
 G = 9.81
 """Gravity [m/s²]."""
+RPM = 2 * np.pi / 60
+"""rad/s per rpm."""
 N_BETA = 12
 """Failure-plane angles tried when minimising the FEE force over β."""
 
@@ -53,6 +55,22 @@ class Geometry:
     """Angle of the pivot→edge line from horizontal with the bucket flat [rad]."""
     lift_arm: tuple[np.ndarray, np.ndarray]
     tilt_arm: tuple[np.ndarray, np.ndarray]
+    p_rated: float
+    """Rated engine power [W]."""
+    w_rated: float
+    """Rated engine speed [rad/s]."""
+    w_idle: float
+    """Low idle [rad/s]."""
+    w_peak: float
+    """Speed of the peak torque [rad/s]."""
+    torque_rise: float
+    inertia: float
+    """Engine-side inertia [kg m²]."""
+    p_conv: float
+    """Converter absorption at stall at rated speed [W]."""
+    eta_hyd: float
+    front_axle: float
+    axle_front: float
 
     @classmethod
     def of(cls, m: Machine, dt: float) -> Geometry:
@@ -75,6 +93,11 @@ class Geometry:
             phi0=float(np.arcsin((m.bucket_pivot_height - m.boom_pivot_height) / m.boom_length)),
             psi0=float(-np.arcsin(m.bucket_pivot_height / m.edge_length)),
             lift_arm=arm(m.lift_arm), tilt_arm=arm(m.tilt_arm),
+            p_rated=1e3 * m.engine_power, w_rated=m.rated_speed * RPM,
+            w_idle=m.idle_speed * RPM, w_peak=m.peak_torque_speed * RPM,
+            torque_rise=m.torque_rise, inertia=m.engine_inertia, p_conv=1e3 * m.converter_power,
+            eta_hyd=m.hydraulic_efficiency, front_axle=m.front_axle,
+            axle_front=m.axle_load_front,
         )  # fmt: skip
 
 
@@ -132,15 +155,32 @@ def fee(
     return h, v
 
 
-def tractive_demand(g: Geometry, throttle: np.ndarray, v_w: np.ndarray) -> np.ndarray:
-    """Torque-converter tractive force at the rim [N] for throttle and wheel speed.
+def engine_torque_max(g: Geometry, w: np.ndarray) -> np.ndarray:
+    """Full-load torque [N m] at engine speed `w` [rad/s], never more than rated power / w.
 
-    The converter's torque grows with the square of engine speed (∝ throttle) and falls with
-    the speed ratio: F = F_max · max(throttle² − (v / v_max)², 0); v_max is the speed where
-    full throttle no longer pulls in the digging gear.
+    The curve rises linearly from rated torque at idle to (1 + torque_rise) × rated at the
+    peak-torque speed, falls back to rated torque at rated speed, and to zero at 1.08 × rated
+    (the governor's high idle); below idle it falls towards zero with the speed.
     """
-    ratio = np.maximum(v_w, 0.0) / g.v_max
-    return g.f_trac * np.maximum(throttle**2 - ratio**2, 0.0)
+    t_r = g.p_rated / g.w_rated
+    knots = [0.0, g.w_idle, g.w_peak, g.w_rated, 1.08 * g.w_rated]
+    curve = t_r * np.interp(w, knots, [0.0, 1.0, 1.0 + g.torque_rise, 1.0, 0.0])
+    return np.minimum(curve, g.p_rated / np.maximum(w, 1.0))
+
+
+def converter(g: Geometry, w: np.ndarray, v_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Torque converter in the digging gear: (impeller torque [N m], rim force [N]).
+
+    With x = w / w_rated the impeller absorbs P_conv / w_rated · x² (a fixed capacity factor),
+    and the rim force falls linearly with the speed ratio from its stall value:
+    F = F_stall · x² · max(1 − v / (v_max · x), 0). The rim power F·v peaks at F_stall·v_max·x³/4
+    (at half the coupling speed), below the absorbed P_conv·x³: the efficiency peaks at
+    F_stall·v_max / (4 P_conv) and is zero at stall, as in a converter.
+    """
+    x = w / g.w_rated
+    t_in = (g.p_conv / g.w_rated) * x**2
+    ratio = np.maximum(v_w, 0.0) / (g.v_max * np.maximum(x, 1e-3))
+    return t_in, g.f_trac * x**2 * np.maximum(1.0 - ratio, 0.0)
 
 
 def moment(rx: np.ndarray, rz: np.ndarray, fx: np.ndarray, fz: np.ndarray) -> np.ndarray:

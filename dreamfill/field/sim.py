@@ -1,13 +1,27 @@
 """The field: N wheel loaders digging N piles, stepped together every 15 ms.
 
-One `Field.step` advances every machine by DT: hydraulics (dead time → lag → force-limited
-joint rates), drive (converter curve, traction limit μ·N, wheel slip), earthmoving forces
-(FEE with surcharge and payload), cylinder forces through the moment arms, and the pile (cut
-into the bucket up to its capacity, spill back out). The bucket-filling cycle of §4.2 lives here
-too, once, for every user: approach with the bucket flat at 50 % throttle until `f_lift`
-exceeds the penetration threshold, loading under the controller, exit (tilt fully back, back
-out) and weighing. All state is NumPy arrays [N]; each machine has its own random stream, so
-a batch of N and N batches of one with the same seeds give the same numbers.
+One `Field.step` advances every machine by DT (FIELD.md, second version):
+- the engine: a diesel whose speed the throttle demands, with a torque curve capped at the
+  rated power; the torque converter absorbs first, the pumps get what it leaves, and where
+  the demand exceeds what the engine makes it lugs down, so traction, lift and tilt slow
+  together (drive + hydraulic power never exceed the rating);
+- hydraulics: dead time → lag → joint rates limited by the pump's flow (∝ engine speed), its
+  power share and relief pressure;
+- drive: converter curve, traction limit μ·N, wheel slip; the front tyres climb the pile's
+  foot (grade resistance) and are blocked where it is higher than they can climb;
+- earthmoving forces: FEE with surcharge at the edge, side plates, the filling resistance of
+  the material inside (growing with the fill ratio), breakout when the edge rises in the
+  pile; a grounded bucket passes its vertical load to the ground;
+- the pile: material in the bucket's footprint enters it (less and less as it fills) or is
+  pushed ahead like a blade's berm, the curled bucket's belly pushes what it meets, the face
+  around the bucket avalanches where it stands steeper than repose; mass is conserved;
+- the exit keeps the loading physics: the machine brakes (≤ μ·N) before it backs away.
+
+The bucket-filling cycle of §4.2 lives here too, once, for every user: approach with the bucket
+flat at 50 % throttle until `f_lift` exceeds the penetration threshold, loading under the
+controller, exit (tilt fully back, brake, back out) and weighing. All state is NumPy arrays
+[N]; each machine has its own random stream, so a batch of N and N batches of one with the
+same seeds give the same numbers.
 """
 
 from __future__ import annotations
@@ -16,7 +30,17 @@ import numpy as np
 
 from dreamfill.errors import ConfigError
 from dreamfill.field.machines import Machine
-from dreamfill.field.physics import G, Geometry, fee, fee_tables, linkage, moment, tractive_demand
+from dreamfill.field.physics import (
+    RPM,
+    G,
+    Geometry,
+    converter,
+    engine_torque_max,
+    fee,
+    fee_tables,
+    linkage,
+    moment,
+)
 from dreamfill.field.pile import DX, N_CELLS, PileBatch
 from dreamfill.field.seeding import SeedLike, seed_sequences
 from dreamfill.signals import (
@@ -36,6 +60,8 @@ APPROACH, LOADING, EXIT, DONE = 0, 1, 2, 3
 """Cycle phases (§4.2); DONE: weighed, the machine waits."""
 EXIT_TIME = 2.0
 """Duration of the exit phase [s]: tilt back, break out, back away; weighed at its end."""
+EXIT_THROTTLE = 0.6
+"""Throttle through the exit: the operator brakes (then reverses) and revs for tilt and lift."""
 APPROACH_MAX = 15.0
 """An approach that has not penetrated after this long [s] is given up (truncated)."""
 OUTCOMES = ("filled", "stuck", "truncated")
@@ -50,16 +76,36 @@ HOLD_FLAT = 0.6
 HOLD_TILT = np.radians(30.0)
 FILL_DRAG = 0.5
 """Share of the payload's frictional weight (tan φ · m g) the entering material pushes against."""
-SURCHARGE = 0.25
+SURCHARGE = 0.5
 """Share of the face's rise over the failure wedge that acts as surcharge height [est]."""
 BREAKOUT = 0.25
-"""Vertical resistance to lifting inside the pile, as K_p γ g d² w times this [est]."""
+"""Vertical resistance to the edge rising inside the pile, as K_p γ g d² w times this [est]."""
+BREAKOUT_SPEED = 0.3
+"""Edge rise speed [m/s] at which the breakout resistance is fully mobilised."""
+FLAT_TILT = np.radians(3.0)
+"""Tilt [rad] within which a grounded bucket lies flat (its floor carries it against curling)."""
 ROCK_TAU = 1.0
 """Decay time [s] of a rock contact when the edge is not rising (lifting clears rocks faster)."""
 GRAIN_TAU = 0.1
 """Correlation time [s] of the granular force noise."""
-THROTTLE_TAU = 0.25
-"""Engine response to the throttle pedal [s]."""
+FILL_GROW = 3.0
+"""Filling resistance: extra share of the payload's frictional weight at a full bucket (∝ fill²)."""
+ARCHING = 0.35
+"""Share of the material above the mouth that rests on the bucket; the rest arches [est]."""
+GROUND_BAND = 0.05
+"""Height [m] over which a bucket's bottom hands its vertical load from the ground to the boom."""
+GOVERNOR_TAU = 0.3
+"""Engine speed governor's time constant [s] (throttle → engine speed)."""
+EXIT_BRAKE = 0.6
+"""First part of the exit [s]: the operator brakes to a stop before reversing."""
+BRAKE_DECEL = 3.0
+"""Service-brake deceleration [m/s²] (capped by tyre grip μ N)."""
+AVALANCHE = 0.1
+"""Share of a slope's excess over repose that slides per 15 ms sweep while digging."""
+ENTRY_FREE = 0.8
+"""Fill ratio up to which swept material enters freely; above it, less and less enters."""
+CLIMB = 0.3
+"""The front tyres climb pile material up to this share of the wheel radius; higher blocks."""
 WHEEL_TAU = 0.1
 """Wheels relaxing to ground speed when they grip [s]."""
 NOISE_BLOCK = 128
@@ -72,6 +118,7 @@ RELIEF_BAND = 0.1
 
 _N_FOOT = 40  # cells behind the edge looked at (floor length + room for rolled-off rock)
 _N_AHEAD = 48  # cells ahead of the edge looked at (surcharge wedge, spill)
+_N_PUSH = 6  # cells ahead of the edge that pushed and spilled material lands on
 
 
 def _pump_share(force: np.ndarray, f_max: float) -> np.ndarray:
@@ -100,6 +147,15 @@ class Field:
         self._offsets = np.arange(-_N_FOOT + 1, _N_AHEAD + 1)
         self._row0 = (np.arange(self.n) * self.h.shape[1])[:, None]
         self._k_noise = NOISE_BLOCK
+        self._n_floor = int(np.ceil(self.g.l_floor / DX))
+        self._repose_step = (DX * np.tan(piles.repose))[:, None]
+        # the belly rises linearly over the floor's cells from the heel to the edge
+        shape = np.zeros(_N_FOOT)
+        shape[_N_FOOT - self._n_floor :] = np.linspace(0.0, 1.0, self._n_floor + 1)[1:]
+        self._belly_shape = shape[None, :]
+        self._heel_drop = self.g.l_edge * np.sin(-self.g.psi0)  # pivot above the heel
+        _, _, edge0, _ = linkage(self.g, np.zeros(1), np.zeros(1), np.zeros(1))
+        self._edge0 = float(edge0[0])  # edge ahead of the boom pivot, bucket flat, boom down
         self.reset()
 
     # ----------------------------------------------------------------------------- cycle
@@ -118,9 +174,12 @@ class Field:
         self.u_eff = np.zeros((n, 2))  # tilt, lift after dead time and lag
         self.cmd_ring = np.zeros((n, g.dead_steps + 1, 2))
         self.ring_pos = 0
-        self.throttle = np.full(n, APPROACH_THROTTLE)
+        self.omega = np.full(n, g.w_idle + APPROACH_THROTTLE * (g.w_rated - g.w_idle))
+        self.t_hyd_demand = z.copy()  # pump torque the hydraulics asked for last step [N m]
+        self.p_drive, self.p_hyd = z.copy(), z.copy()  # power to converter and pumps [W]
         self.volume = z.copy()  # bucket content [m³ loose]
         self.rock = z.copy()
+        self.edge_rise = z.copy()  # upward speed of the cutting edge last step [m/s]
         self.grain = z.copy()
         self.f_t = z.copy()
         self.f_lift, self.f_tilt = z.copy(), z.copy()
@@ -149,7 +208,7 @@ class Field:
         ex = self.phase >= EXIT
         cmd[ex, 0] = 1.0
         cmd[ex, 1] = np.where(self.t[ex] - self.t_phase[ex] < EXIT_TIME, 0.5, 0.0)
-        cmd[ex, 2] = np.where(self.t[ex] - self.t_phase[ex] > 0.6, 0.4, 0.0)  # reverse gear
+        cmd[ex, 2] = EXIT_THROTTLE  # engine speed for the hydraulics; braking, then reverse
         cmd[self.phase == DONE] = 0.0
         return cmd
 
@@ -243,34 +302,89 @@ class Field:
         q = self.gamma_g * (SURCHARGE * rise + (d_full - d))
         h_fee, v_fee = fee(self.fee_tables, d, q, alpha, self.gamma_g, p.cohesion, g.width)
         k0 = 1.0 - np.sin(p.phi)  # at-rest earth pressure on the side plates
+        # the bucket's body in the pile: side plates over the floor's length, and the filling
+        # resistance of the material inside, growing with the fill ratio
         h_side = 2.0 * k0 * np.tan(p.delta) * (0.5 * self.gamma_g * d**2 + q * d) * g.l_floor
         m_b = p.density * self.volume
+        fill = self.volume / (g.bucket_capacity * p.fill_factor)
         in_pile = d > 0.0
-        h_fill = FILL_DRAG * np.tan(p.phi) * m_b * G * in_pile
+        # (only as far as the mouth is in the pile: an edge skimming the face pushes little in)
+        engaged = np.clip(d / (0.5 * g.h_mouth), 0.0, 1.0)
+        h_fill = np.tan(p.phi) * m_b * G * (FILL_DRAG + FILL_GROW * fill**2) * engaged
         a = np.exp(-DT / GRAIN_TAU)
         self.grain = a * self.grain + np.sqrt(1 - a * a) * noise[:, 6]
         grain = np.maximum(1.0 + p.granularity * self.grain, 0.0)
         h_dig = (h_fee + h_side + h_fill) * grain + self.rock * in_pile
         v_dig = v_fee * grain
+        # material above the mouth rests partly on the bucket (the rest arches onto the pile)
         over = np.maximum(win[:, :_N_FOOT] - (z_cut + g.h_mouth)[:, None], 0.0).sum(axis=1)
-        w_over = self.gamma_g * g.width * DX * over
-        # lifting inside the pile mobilises passive earth pressure above the bucket (Rankine K_p)
+        w_over = ARCHING * self.gamma_g * g.width * DX * over
+        # the edge rising inside the pile (lift or curl) mobilises passive earth pressure above
+        # it (Rankine K_p), growing with its speed up to BREAKOUT_SPEED
         k_p = np.tan(np.pi / 4 + p.phi / 2) ** 2
-        lifting = np.maximum(self.u_eff[:, 1], 0.0)
-        v_break = BREAKOUT * k_p * self.gamma_g * g.width * d**2 * lifting
-        h_dig = np.where(exiting, 0.0, h_dig)
+        rising = np.clip(self.edge_rise / BREAKOUT_SPEED, 0.0, 1.0)
+        d_over = np.minimum(d_full, 2.0 * g.h_mouth)  # the face above the edge, not only the mouth
+        v_break = BREAKOUT * k_p * self.gamma_g * g.width * d_over**2 * rising
+        # a bucket resting on the ground passes its vertical load to the ground, not the boom
+        z_bottom = np.minimum(z_e, z_b - g.l_edge * np.sin(-g.psi0))
+        support = np.clip((GROUND_BAND - z_bottom) / GROUND_BAND, 0.0, 1.0)
+        support = support * (self.u_eff[:, 1] <= 0.05)
+
+        # -- engine: one diesel drives the converter and the pumps (FIELD.md Engine)
+        w_dem = g.w_idle + cmd[:, 2] * (g.w_rated - g.w_idle)
+        t_max = engine_torque_max(g, self.omega)
+        t_conv, f_conv = converter(g, self.omega, self.v_w)
+        # braking in the exit, the drive is declutched; reversing, it takes part throttle
+        reversing = exiting & (self.t - self.t_phase > EXIT_BRAKE)
+        t_conv = np.where(exiting & ~reversing, 0.0, t_conv * np.where(reversing, 0.4, 1.0))
+        demand = t_conv + self.t_hyd_demand
+        t_eng = np.clip(demand + g.inertia * (w_dem - self.omega) / GOVERNOR_TAU, 0.0, t_max)
+        t_drive = np.minimum(t_conv, t_eng)  # the converter absorbs first (hydrodynamic)
+        p_hyd_avail = (t_eng - t_drive) * self.omega  # the pumps get what the drive leaves
+        # the engine lugs down where the demand exceeds what it makes: wheels and pumps slow
+        self.omega = np.clip(
+            self.omega + DT * (t_eng - demand) / g.inertia, 0.3 * g.w_idle, 1.08 * g.w_rated
+        )
+        self.p_drive = t_drive * self.omega
 
         # -- drive: converter curve, traction limit μ N, wheel slip (§FIELD Drive)
-        self.throttle += (cmd[:, 2] - self.throttle) * (DT / THROTTLE_TAU)
         m_tot = g.mass + m_b
-        normal = m_tot * G + v_dig + w_over + v_break
-        f_dem = tractive_demand(g, np.where(exiting, 0.0, self.throttle), self.v_w)
+        normal = m_tot * G + (1.0 - support) * (v_dig + w_over + v_break)
+        f_dem = f_conv * (t_drive / np.maximum(t_conv, 1e-9))
+        f_dem = np.where(exiting, 0.0, f_dem)
         f_grip = p.mu_ground * normal
         f_t = np.minimum(f_dem, f_grip)
         f_rr = p.rolling_resistance * normal
-        v_new = np.maximum(self.v_g + (f_t - f_rr - h_dig) / m_tot * DT, 0.0)
-        stalled = v_new <= 0.0
+        # the front tyres climb the pile's foot (grade resistance) and cannot drive into it
+        x_tyre = self.x_m + self._edge0 - g.front_axle
+        it = np.clip(np.floor(x_tyre / DX).astype(np.int64), 0, N_CELLS - 2)
+        h_flat = self.h.reshape(-1)
+        h_tyre = h_flat[self._row0[:, 0] + it]
+        slope = np.maximum(h_flat[self._row0[:, 0] + it + 1] - h_tyre, 0.0) / DX
+        f_grade = g.axle_front * g.mass * G * np.minimum(slope, 1.0) * (h_tyre > 0.01)
+        f_rr = f_rr + f_grade
+        # exit: brake to a stop, then back away under a speed controller in reverse gear
+        elapsed = self.t - self.t_phase
+        f_brake = np.minimum(p.mu_ground * normal, BRAKE_DECEL * m_tot)
+        v_target = np.where(elapsed > EXIT_BRAKE, -0.8, 0.0)
+        f_rev = np.clip(m_tot * (v_target - self.v_g) / 0.8, -0.4 * g.f_trac, 0.0)
+        f_exit = np.where(self.v_g > 0.0, -f_brake, f_rev)
+        f_drive = np.where(exiting, f_exit, f_t)
+        resist = h_dig * (self.v_g >= 0.0) + f_rr * np.sign(self.v_g + (self.v_g == 0) * f_drive)
+        v_new = self.v_g + (f_drive - resist) / m_tot * DT
+        v_new = np.where(exiting, v_new, np.maximum(v_new, 0.0))
+        # braking or pushing, the forward motion stops where the forces no longer carry it
+        crossed = (self.v_g > 0.0) & (v_new < 0.0)
+        v_new = np.where(crossed, 0.0, v_new)
+        x_new = self.x_m + v_new * DT
+        blocked = h_flat[self._row0[:, 0] + np.clip(
+            np.floor((x_new + self._edge0 - g.front_axle) / DX).astype(np.int64), 0, N_CELLS - 1
+        )] > CLIMB * g.r_wheel
+        blocked = blocked & (v_new > 0.0)
+        v_new = np.where(blocked, 0.0, v_new)
+        stalled = (v_new <= 0.0) & ~exiting
         h_app = np.where(stalled, np.clip(f_t - f_rr, 0.0, h_dig), h_dig)
+        h_app = np.where(exiting & (v_new <= 0.0), 0.0, h_app)
         share = h_app / np.maximum(h_dig, 1.0)
         slip = f_dem > f_grip
         v_w = np.where(
@@ -279,26 +393,20 @@ class Field:
             v_new + (self.v_w - self.v_g) * (1.0 - DT / WHEEL_TAU),
         )
         v_w = np.maximum(v_w, v_new)
-        # exit: the machine backs away under its own speed controller (kinematic)
-        elapsed = self.t - self.t_phase
-        v_target = np.where(self.phase == EXIT, np.where(elapsed > 0.6, -0.8, 0.0), 0.0)
-        f_exit = m_tot * (v_target - self.v_g) / 0.8 + f_rr * np.sign(v_target - self.v_g)
-        f_exit = np.clip(f_exit, -0.4 * g.f_trac, 0.4 * g.f_trac)  # reverse gear, part throttle
-        v_exit = self.v_g + (f_exit - f_rr * np.sign(self.v_g)) / m_tot * DT
-        v_new = np.where(exiting, v_exit, v_new)
-        v_w = np.where(exiting, v_exit, v_w)
-        f_t = np.where(exiting, f_exit, f_t)
+        v_w = np.where(exiting, v_new, v_w)
+        # the rimpull signal is the driveline's: the service brakes act at the hubs, beyond it
+        f_t = np.where(exiting, np.where(self.v_g > 0.0, 0.0, f_rev), f_t)
 
         # -- cylinder forces from equilibrium of the bucket and the boom
         psi = g.psi0 + self.theta_tilt
         r_g = 0.55 * g.l_edge
         x_g, z_g = x_b + r_g * np.cos(psi + 0.45), z_b + r_g * np.sin(psi + 0.45)
         f_x = -h_app
-        f_z = -(v_dig * share + w_over + v_break)
+        f_z = -(v_dig * share + w_over + v_break) * (1.0 - support)
         w_bucket = (g.bucket_mass + m_b) * G
-        # with the boom down and the bucket on the ground, the ground carries the weights
-        support = np.clip(1.0 - self.theta_lift / np.radians(1.0), 0.0, 1.0) * (z_e < 0.03)
-        m_tilt = moment(x_e - x_b, z_e - z_b, f_x, f_z) + (1.0 - support) * moment(
+        # only a bucket lying flat rests its weight on the ground against curling
+        flat = support * np.clip(1.0 - np.abs(self.theta_tilt) / FLAT_TILT, 0.0, 1.0)
+        m_tilt = moment(x_e - x_b, z_e - z_b, f_x, f_z) + (1.0 - flat) * moment(
             x_g - x_b, z_g - z_b, 0.0, -w_bucket
         )
         phi = g.phi0 + self.theta_lift
@@ -307,21 +415,34 @@ class Field:
             0.5 * g.l_boom * np.cos(phi), 0.0, 0.0, -g.boom_mass * G
         )
         m_lift = dig_lift + (1.0 - support) * weight_lift
-        f_tilt = -m_tilt / np.interp(self.theta_tilt, *g.tilt_arm)
-        f_lift = -m_lift / np.interp(self.theta_lift, *g.lift_arm)
+        r_tilt = np.interp(self.theta_tilt, *g.tilt_arm)
+        r_lift = np.interp(self.theta_lift, *g.lift_arm)
+        f_tilt = -m_tilt / r_tilt
+        f_lift = -m_lift / r_lift
 
-        # -- hydraulics: dead time (ring buffer) → first-order lag → force-limited rates
+        # -- hydraulics: dead time (ring buffer) → first-order lag → force-limited rates; the
+        #    pump's flow follows engine speed and its power is what the engine has left
         ring = self.cmd_ring
         ring[:, self.ring_pos] = cmd[:, :2]
         self.ring_pos = (self.ring_pos + 1) % ring.shape[1]
         delayed = ring[:, self.ring_pos]  # the command written dead_steps samples ago
         self.u_eff += (delayed - self.u_eff) * (DT / g.lag)
         u_t, u_l = self.u_eff[:, 0], self.u_eff[:, 1]
-        flow = np.minimum(1.0, 1.3 / np.maximum(np.abs(u_l) + 0.6 * np.abs(u_t), 1e-9))
+        pump = self.omega / g.w_rated
+        flow = np.minimum(1.0, 1.3 * pump / np.maximum(np.abs(u_l) + 0.6 * np.abs(u_t), 1e-9))
         stall_l = _pump_share(f_lift, g.f_lift_max)
         stall_t = _pump_share(f_tilt, g.f_tilt_max)
         w_l = u_l * g.lift_rate * flow * np.where(u_l > 0, stall_l, 1.0)
         w_t = u_t * g.tilt_rate * flow * np.where(u_t > 0, stall_t, 1.0)
+        # the pumps work against the cylinder forces (lowering with the load needs no power)
+        work_l = np.maximum(f_lift * w_l * r_lift, 0.0)
+        work_t = np.maximum(f_tilt * w_t * r_tilt, 0.0)
+        p_hyd = (work_l + work_t) / g.eta_hyd
+        scale = np.minimum(1.0, p_hyd_avail / np.maximum(p_hyd, 1e-9))
+        w_l = np.where(work_l > 0, w_l * scale, w_l)
+        w_t = np.where(work_t > 0, w_t * scale, w_t)
+        self.t_hyd_demand = p_hyd / np.maximum(self.omega, 1.0)
+        self.p_hyd = p_hyd * scale
         # a load beyond relief opens the relief valve: the joint yields, the force stays there
         over_l = np.maximum(f_lift / g.f_lift_max - 1.0, 0.0)
         over_t = np.maximum(f_tilt / g.f_tilt_max - 1.0, 0.0)
@@ -345,11 +466,13 @@ class Field:
         hit = unif[:, 0] < p.rock_rate * travel
         size = -np.log(np.maximum(unif[:, 1], 1e-12)) * p.rock_force
         rise_rate = np.maximum(z_e1 - z_e, 0.0) / DT
+        self.edge_rise = rise_rate
         self.rock = self.rock * np.exp(-DT * (1.0 + 10.0 * rise_rate) / ROCK_TAU) + hit * size
-        self.rock = np.where(exiting, 0.0, self.rock)
 
-        # -- the pile: cut what lies over the bucket's footprint, up to the capacity; spill
-        self._cut_and_spill(x_e1, np.maximum(z_e1, 0.0))
+        # -- the pile: what lies in the bucket's footprint enters it or is pushed ahead; spill
+        x_b1, z_b1, _, _ = linkage(g, self.x_m, self.theta_lift, self.theta_tilt)
+        z_heel = np.maximum(z_b1 - self._heel_drop, 0.0)
+        self._cut_and_spill(x_e1, np.maximum(z_e1, 0.0), z_heel)
 
     def capacity(self) -> np.ndarray:
         """Volume [m³] the bucket holds at its current tilt: heaped × fill factor when tilted."""
@@ -365,28 +488,51 @@ class Field:
         """
         return self.volume / (self.g.bucket_capacity * self.piles.fill_factor)
 
-    def _cut_and_spill(self, x_e: np.ndarray, z_cut: np.ndarray) -> None:
+    def _cut_and_spill(self, x_e: np.ndarray, z_cut: np.ndarray, z_heel: np.ndarray) -> None:
+        """Material in the bucket's footprint (floor × mouth) enters it or is pushed ahead.
+
+        Entry slows as the bucket fills (the material inside resists the inflow): all that the
+        footprint sweeps enters up to ENTRY_FREE of the capacity at the bucket's tilt, a share
+        falling linearly to zero at full above it, never more than the room left; the rest is
+        pushed ahead of the edge like a blade's berm (raising the face the edge digs). Below the
+        edge the bucket's belly (a line from the edge down to the heel at `z_heel`, which a curled
+        bucket drives through the pile) pushes what it meets ahead too, so nothing stays inside
+        the bucket's body and mass is conserved.
+        """
         g = self.g
         idx, win = self._window(x_e)
+        # the face around the bucket avalanches where it stands steeper than repose: material
+        # ahead of and above the mouth slides into it as the bucket rises (one sweep per step)
+        diff = win[:, 1:] - win[:, :-1]
+        excess = np.abs(diff) - self._repose_step
+        flow = AVALANCHE * np.sign(diff) * np.maximum(excess, 0.0)
+        win[:, :-1] += flow
+        win[:, 1:] -= flow
         foot = win[:, :_N_FOOT]
-        n_floor = int(np.ceil(g.l_floor / DX))
+        n_floor = self._n_floor
         cut = np.clip(foot - z_cut[:, None], 0.0, g.h_mouth)
         cut[:, : _N_FOOT - n_floor] = 0.0
         vol = g.width * DX * cut.sum(axis=1)
+        z_belly = z_heel[:, None] + (z_cut - z_heel)[:, None] * self._belly_shape
+        belly = np.clip(np.minimum(foot, z_cut[:, None]) - z_belly, 0.0, None)
+        belly[:, : _N_FOOT - n_floor] = 0.0
         cap = self.capacity()
         room = np.maximum(cap - self.volume, 0.0)
+        fill = np.clip(self.volume / np.maximum(cap, 1e-9), 0.0, 1.0)
         # swept material × fill factor enters the bucket; of coarse material (fill factor < 1)
         # the rest rolls off beside the bucket onto the dug floor behind the edge
         eta = np.minimum(self.piles.fill_factor, 1.0)
-        taken = np.minimum(vol, room / eta)
-        scale = taken / np.maximum(vol, 1e-12)
-        win[:, :_N_FOOT] = foot - cut * scale[:, None]
+        entry = np.clip((1.0 - fill) / (1.0 - ENTRY_FREE), 0.0, 1.0)
+        taken = np.minimum(vol * entry, room / eta)
+        pushed = vol - taken + g.width * DX * belly.sum(axis=1)
+        win[:, :_N_FOOT] = foot - cut - belly
         self.volume = self.volume + eta * taken
         n_back = _N_FOOT - n_floor
         win[:, :n_back] += ((1.0 - eta) * taken / (g.width * DX * n_back))[:, None]
         spill = np.maximum(self.volume - cap, 0.0) * min(1.0, DT / SPILL_TAU)
         self.volume = self.volume - spill
-        win[:, _N_FOOT : _N_FOOT + 6] += (spill / (g.width * DX * 6))[:, None]
+        ahead = (pushed + spill) / (g.width * DX * _N_PUSH)
+        win[:, _N_FOOT : _N_FOOT + _N_PUSH] += ahead[:, None]
         self.h.reshape(-1)[idx] = win
 
     def true_signals(self) -> np.ndarray:
@@ -412,6 +558,14 @@ class Field:
         return np.clip(noisy, OBS_LOW, OBS_HIGH).astype(np.float32)
 
     # ------------------------------------------------------------------------- accounting
+    def power(self) -> np.ndarray:
+        """Engine power [W] the drive and the hydraulics took in the last step (≤ rated)."""
+        return self.p_drive + self.p_hyd
+
+    def engine_speed(self) -> np.ndarray:
+        """Engine speed [rpm] (never an observation: the six signals stay the paper's)."""
+        return self.omega / RPM
+
     def pile_mass(self) -> np.ndarray:
         """Mass [kg] left in each pile's strip."""
         return self.piles.density * self.g.width * DX * self.h.sum(axis=1)

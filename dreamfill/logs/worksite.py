@@ -259,9 +259,11 @@ TRUTH_SCHEMA = {
     "row_start": pl.Int64, "row_end": pl.Int64, "t_start": pl.Float64, "t_end": pl.Float64,
     "mass_weighed": pl.Float64, "mass_true": pl.Float64, "loading_time": pl.Float64,
     "outcome": pl.String, "success": pl.Boolean, "operator": pl.String, "pile": pl.String,
-    "material": pl.String, "visit": pl.Int64,
+    "material": pl.String, "visit": pl.Int64, "peak_power": pl.Float64,
+    "min_engine_speed": pl.Float64,
 }  # fmt: skip
-"""Ground truth of each filling: file rows/times of penetration and of the first exit sample."""
+"""Ground truth of each filling: file rows/times of penetration and of the first exit sample,
+and the engine's peak power [kW] and lowest speed [rpm] while loading."""
 
 
 def simulate_worksite(config: WorksiteConfig, out: str | Path, progress: bool = True) -> dict:
@@ -309,6 +311,7 @@ def simulate_worksite(config: WorksiteConfig, out: str | Path, progress: bool = 
                             mass_weighed=r.mass_weighed, mass_true=r.mass_true,
                             loading_time=r.loading_time, outcome=r.outcome, success=r.success,
                             operator=op, pile=r.pile_id, material=r.material, visit=v,
+                            peak_power=r.peak_power, min_engine_speed=r.min_engine_speed,
                         )
                     )  # fmt: skip
                     outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
