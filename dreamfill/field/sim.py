@@ -119,12 +119,18 @@ RELIEF_BAND = 0.1
 _N_FOOT = 40  # cells behind the edge looked at (floor length + room for rolled-off rock)
 _N_AHEAD = 48  # cells ahead of the edge looked at (surcharge wedge, spill)
 _N_PUSH = 6  # cells ahead of the edge that pushed and spilled material lands on
+_N_SLIDE = 20  # cells ahead of the edge whose slopes avalanche while digging
+
+
+def _clip(x, low, high):
+    """np.clip without its wrapper's overhead (the field's arrays are small, the calls many)."""
+    return np.minimum(np.maximum(x, low), high)
 
 
 def _pump_share(force: np.ndarray, f_max: float) -> np.ndarray:
     """Share of full joint speed the hydraulics give against `force` (power limit, relief)."""
     power = np.minimum(1.0, PUMP_CORNER * f_max / np.maximum(force, 1.0))
-    return power * np.clip((f_max - force) / (RELIEF_BAND * f_max), 0.0, 1.0)
+    return power * _clip((f_max - force) / (RELIEF_BAND * f_max), 0.0, 1.0)
 
 
 class Field:
@@ -202,8 +208,8 @@ class Field:
         obs = self.obs
         cmd = np.zeros((self.n, 3))
         # approach: bucket flat on the ground, 50 % throttle
-        cmd[:, 0] = np.clip(-0.2 * obs[:, 0], -1, 1)
-        cmd[:, 1] = np.clip(-0.2 * obs[:, 1], -1, 1)
+        cmd[:, 0] = _clip(-0.2 * obs[:, 0], -1, 1)
+        cmd[:, 1] = _clip(-0.2 * obs[:, 1], -1, 1)
         cmd[:, 2] = APPROACH_THROTTLE
         ex = self.phase >= EXIT
         cmd[ex, 0] = 1.0
@@ -224,7 +230,7 @@ class Field:
             if np.isnan(u).any():
                 raise ValueError("NaN in the loading command")
             load = self.phase == LOADING
-            cmd[load] = np.clip(u[load], ACT_LOW, ACT_HIGH)
+            cmd[load] = _clip(u[load], ACT_LOW, ACT_HIGH)
         self.last_cmd = cmd.astype(np.float32)
         self._physics(cmd)
         self.t = self.t + DT
@@ -263,7 +269,7 @@ class Field:
         if done.any():
             self.phase[done] = DONE
             self.mass_true[done] = self.piles.density[done] * self.volume[done]
-            err = np.clip(self._noise[done, self._k_noise - 1, 7], -2.0, 2.0)
+            err = _clip(self._noise[done, self._k_noise - 1, 7], -2.0, 2.0)
             self.mass_weighed[done] = self.mass_true[done] * (1.0 + self.g.weigh_error * err)
 
     # --------------------------------------------------------------------------- physics
@@ -273,7 +279,7 @@ class Field:
         self._k_noise = 0
 
     def _window(self, x_e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ie = np.clip(np.floor(x_e / DX).astype(np.int64), _N_FOOT, N_CELLS - _N_AHEAD - 1)
+        ie = _clip(np.floor(x_e / DX).astype(np.int64), _N_FOOT, N_CELLS - _N_AHEAD - 1)
         flat = self._row0 + ie[:, None] + self._offsets  # into the flattened profiles
         return flat, self.h.reshape(-1)[flat]
 
@@ -293,11 +299,11 @@ class Field:
         front = win[:, _N_FOOT]
         d_full = np.maximum(front - z_cut, 0.0)
         d = np.minimum(d_full, g.h_mouth)
-        alpha = np.clip(g.rake + self.theta_tilt, np.radians(5.0), np.radians(85.0))
+        alpha = _clip(g.rake + self.theta_tilt, np.radians(5.0), np.radians(85.0))
         # surcharge q: material above the edge's failure wedge on the sloped face, and any
         # material above the bucket's mouth (FIELD.md: in a pile the surcharge dominates)
         l_wedge = d * (1.0 / np.tan(alpha) + 1.0 / np.tan(np.pi / 4 - p.phi / 2))
-        j = np.clip(np.rint(l_wedge / DX).astype(np.int64), 0, _N_AHEAD - 1)
+        j = _clip(np.rint(l_wedge / DX).astype(np.int64), 0, _N_AHEAD - 1)
         rise = np.maximum(win[rows, _N_FOOT + j] - front, 0.0)
         q = self.gamma_g * (SURCHARGE * rise + (d_full - d))
         h_fee, v_fee = fee(self.fee_tables, d, q, alpha, self.gamma_g, p.cohesion, g.width)
@@ -309,7 +315,7 @@ class Field:
         fill = self.volume / (g.bucket_capacity * p.fill_factor)
         in_pile = d > 0.0
         # (only as far as the mouth is in the pile: an edge skimming the face pushes little in)
-        engaged = np.clip(d / (0.5 * g.h_mouth), 0.0, 1.0)
+        engaged = _clip(d / (0.5 * g.h_mouth), 0.0, 1.0)
         h_fill = np.tan(p.phi) * m_b * G * (FILL_DRAG + FILL_GROW * fill**2) * engaged
         a = np.exp(-DT / GRAIN_TAU)
         self.grain = a * self.grain + np.sqrt(1 - a * a) * noise[:, 6]
@@ -322,12 +328,12 @@ class Field:
         # the edge rising inside the pile (lift or curl) mobilises passive earth pressure above
         # it (Rankine K_p), growing with its speed up to BREAKOUT_SPEED
         k_p = np.tan(np.pi / 4 + p.phi / 2) ** 2
-        rising = np.clip(self.edge_rise / BREAKOUT_SPEED, 0.0, 1.0)
+        rising = _clip(self.edge_rise / BREAKOUT_SPEED, 0.0, 1.0)
         d_over = np.minimum(d_full, 2.0 * g.h_mouth)  # the face above the edge, not only the mouth
         v_break = BREAKOUT * k_p * self.gamma_g * g.width * d_over**2 * rising
         # a bucket resting on the ground passes its vertical load to the ground, not the boom
         z_bottom = np.minimum(z_e, z_b - g.l_edge * np.sin(-g.psi0))
-        support = np.clip((GROUND_BAND - z_bottom) / GROUND_BAND, 0.0, 1.0)
+        support = _clip((GROUND_BAND - z_bottom) / GROUND_BAND, 0.0, 1.0)
         support = support * (self.u_eff[:, 1] <= 0.05)
 
         # -- engine: one diesel drives the converter and the pumps (FIELD.md Engine)
@@ -338,11 +344,11 @@ class Field:
         reversing = exiting & (self.t - self.t_phase > EXIT_BRAKE)
         t_conv = np.where(exiting & ~reversing, 0.0, t_conv * np.where(reversing, 0.4, 1.0))
         demand = t_conv + self.t_hyd_demand
-        t_eng = np.clip(demand + g.inertia * (w_dem - self.omega) / GOVERNOR_TAU, 0.0, t_max)
+        t_eng = _clip(demand + g.inertia * (w_dem - self.omega) / GOVERNOR_TAU, 0.0, t_max)
         t_drive = np.minimum(t_conv, t_eng)  # the converter absorbs first (hydrodynamic)
         p_hyd_avail = (t_eng - t_drive) * self.omega  # the pumps get what the drive leaves
         # the engine lugs down where the demand exceeds what it makes: wheels and pumps slow
-        self.omega = np.clip(
+        self.omega = _clip(
             self.omega + DT * (t_eng - demand) / g.inertia, 0.3 * g.w_idle, 1.08 * g.w_rated
         )
         self.p_drive = t_drive * self.omega
@@ -357,7 +363,7 @@ class Field:
         f_rr = p.rolling_resistance * normal
         # the front tyres climb the pile's foot (grade resistance) and cannot drive into it
         x_tyre = self.x_m + self._edge0 - g.front_axle
-        it = np.clip(np.floor(x_tyre / DX).astype(np.int64), 0, N_CELLS - 2)
+        it = _clip(np.floor(x_tyre / DX).astype(np.int64), 0, N_CELLS - 2)
         h_flat = self.h.reshape(-1)
         h_tyre = h_flat[self._row0[:, 0] + it]
         slope = np.maximum(h_flat[self._row0[:, 0] + it + 1] - h_tyre, 0.0) / DX
@@ -367,7 +373,7 @@ class Field:
         elapsed = self.t - self.t_phase
         f_brake = np.minimum(p.mu_ground * normal, BRAKE_DECEL * m_tot)
         v_target = np.where(elapsed > EXIT_BRAKE, -0.8, 0.0)
-        f_rev = np.clip(m_tot * (v_target - self.v_g) / 0.8, -0.4 * g.f_trac, 0.0)
+        f_rev = _clip(m_tot * (v_target - self.v_g) / 0.8, -0.4 * g.f_trac, 0.0)
         f_exit = np.where(self.v_g > 0.0, -f_brake, f_rev)
         f_drive = np.where(exiting, f_exit, f_t)
         resist = h_dig * (self.v_g >= 0.0) + f_rr * np.sign(self.v_g + (self.v_g == 0) * f_drive)
@@ -377,13 +383,13 @@ class Field:
         crossed = (self.v_g > 0.0) & (v_new < 0.0)
         v_new = np.where(crossed, 0.0, v_new)
         x_new = self.x_m + v_new * DT
-        blocked = h_flat[self._row0[:, 0] + np.clip(
+        blocked = h_flat[self._row0[:, 0] + _clip(
             np.floor((x_new + self._edge0 - g.front_axle) / DX).astype(np.int64), 0, N_CELLS - 1
         )] > CLIMB * g.r_wheel
         blocked = blocked & (v_new > 0.0)
         v_new = np.where(blocked, 0.0, v_new)
         stalled = (v_new <= 0.0) & ~exiting
-        h_app = np.where(stalled, np.clip(f_t - f_rr, 0.0, h_dig), h_dig)
+        h_app = np.where(stalled, _clip(f_t - f_rr, 0.0, h_dig), h_dig)
         h_app = np.where(exiting & (v_new <= 0.0), 0.0, h_app)
         share = h_app / np.maximum(h_dig, 1.0)
         slip = f_dem > f_grip
@@ -405,7 +411,7 @@ class Field:
         f_z = -(v_dig * share + w_over + v_break) * (1.0 - support)
         w_bucket = (g.bucket_mass + m_b) * G
         # only a bucket lying flat rests its weight on the ground against curling
-        flat = support * np.clip(1.0 - np.abs(self.theta_tilt) / FLAT_TILT, 0.0, 1.0)
+        flat = support * _clip(1.0 - np.abs(self.theta_tilt) / FLAT_TILT, 0.0, 1.0)
         m_tilt = moment(x_e - x_b, z_e - z_b, f_x, f_z) + (1.0 - flat) * moment(
             x_g - x_b, z_g - z_b, 0.0, -w_bucket
         )
@@ -448,12 +454,12 @@ class Field:
         over_t = np.maximum(f_tilt / g.f_tilt_max - 1.0, 0.0)
         w_l = np.where(over_l > 0, np.minimum(w_l, -g.lift_rate * np.minimum(over_l, 1.0)), w_l)
         w_t = np.where(over_t > 0, np.minimum(w_t, -g.tilt_rate * np.minimum(over_t, 1.0)), w_t)
-        f_lift = np.clip(f_lift, -g.f_lift_max, g.f_lift_max)
-        f_tilt = np.clip(f_tilt, -g.f_tilt_max, g.f_tilt_max)
-        self.theta_lift = np.clip(self.theta_lift + w_l * DT, 0.0, g.lift_max)
+        f_lift = _clip(f_lift, -g.f_lift_max, g.f_lift_max)
+        f_tilt = _clip(f_tilt, -g.f_tilt_max, g.f_tilt_max)
+        self.theta_lift = _clip(self.theta_lift + w_l * DT, 0.0, g.lift_max)
         _, z_b1, _, _ = linkage(g, self.x_m, self.theta_lift, self.theta_tilt)
-        tilt_low = np.arcsin(np.clip(-z_b1 / g.l_edge, -1.0, 1.0)) - g.psi0  # edge above ground
-        self.theta_tilt = np.clip(
+        tilt_low = np.arcsin(_clip(-z_b1 / g.l_edge, -1.0, 1.0)) - g.psi0  # edge above ground
+        self.theta_tilt = _clip(
             self.theta_tilt + w_t * DT, np.maximum(tilt_low, g.tilt_min), g.tilt_max
         )
         self.x_m = self.x_m + v_new * DT
@@ -477,7 +483,7 @@ class Field:
     def capacity(self) -> np.ndarray:
         """Volume [m³] the bucket holds at its current tilt: heaped × fill factor when tilted."""
         # tilted forward (dumping) it holds less, nothing at −HOLD_FLAT / (1 − HOLD_FLAT) · 30°
-        hold = np.clip(HOLD_FLAT + (1 - HOLD_FLAT) * self.theta_tilt / HOLD_TILT, 0.0, 1.0)
+        hold = _clip(HOLD_FLAT + (1 - HOLD_FLAT) * self.theta_tilt / HOLD_TILT, 0.0, 1.0)
         return self.g.bucket_capacity * self.piles.fill_factor * hold
 
     def fill_view(self) -> np.ndarray:
@@ -503,26 +509,27 @@ class Field:
         idx, win = self._window(x_e)
         # the face around the bucket avalanches where it stands steeper than repose: material
         # ahead of and above the mouth slides into it as the bucket rises (one sweep per step)
-        diff = win[:, 1:] - win[:, :-1]
+        a, b = _N_FOOT - self._n_floor - 2, _N_FOOT + _N_SLIDE
+        diff = win[:, a + 1 : b] - win[:, a : b - 1]
         excess = np.abs(diff) - self._repose_step
         flow = AVALANCHE * np.sign(diff) * np.maximum(excess, 0.0)
-        win[:, :-1] += flow
-        win[:, 1:] -= flow
+        win[:, a : b - 1] += flow
+        win[:, a + 1 : b] -= flow
         foot = win[:, :_N_FOOT]
         n_floor = self._n_floor
-        cut = np.clip(foot - z_cut[:, None], 0.0, g.h_mouth)
+        cut = _clip(foot - z_cut[:, None], 0.0, g.h_mouth)
         cut[:, : _N_FOOT - n_floor] = 0.0
         vol = g.width * DX * cut.sum(axis=1)
         z_belly = z_heel[:, None] + (z_cut - z_heel)[:, None] * self._belly_shape
-        belly = np.clip(np.minimum(foot, z_cut[:, None]) - z_belly, 0.0, None)
+        belly = np.maximum(np.minimum(foot, z_cut[:, None]) - z_belly, 0.0)
         belly[:, : _N_FOOT - n_floor] = 0.0
         cap = self.capacity()
         room = np.maximum(cap - self.volume, 0.0)
-        fill = np.clip(self.volume / np.maximum(cap, 1e-9), 0.0, 1.0)
+        fill = _clip(self.volume / np.maximum(cap, 1e-9), 0.0, 1.0)
         # swept material × fill factor enters the bucket; of coarse material (fill factor < 1)
         # the rest rolls off beside the bucket onto the dug floor behind the edge
         eta = np.minimum(self.piles.fill_factor, 1.0)
-        entry = np.clip((1.0 - fill) / (1.0 - ENTRY_FREE), 0.0, 1.0)
+        entry = _clip((1.0 - fill) / (1.0 - ENTRY_FREE), 0.0, 1.0)
         taken = np.minimum(vol * entry, room / eta)
         pushed = vol - taken + g.width * DX * belly.sum(axis=1)
         win[:, :_N_FOOT] = foot - cut - belly
@@ -555,7 +562,7 @@ class Field:
             self._draw_noise()
         std = SENSOR_STD + SENSOR_REL * np.abs(true)
         noisy = true + std * self._noise[:, self._k_noise, :6]
-        return np.clip(noisy, OBS_LOW, OBS_HIGH).astype(np.float32)
+        return _clip(noisy, OBS_LOW, OBS_HIGH).astype(np.float32)
 
     # ------------------------------------------------------------------------- accounting
     def power(self) -> np.ndarray:
