@@ -165,3 +165,27 @@ def test_engine_fields_round_trip_and_are_validated(tmp_path):
         Machine.from_toml(_machine_toml(tmp_path, peak_torque_speed=1900.0))
     with pytest.raises(ConfigError, match="engine_power"):
         Machine.from_toml(_machine_toml(tmp_path, engine_power="nan"))
+
+
+def test_geometry_and_material_cross_checks(tmp_path):
+    with pytest.raises(ConfigError, match="bucket_pivot_height"):
+        Machine.from_toml(_machine_toml(tmp_path, bucket_pivot_height=1.5))
+    from dreamfill.field import MATERIALS, Material
+
+    text = MATERIALS["gravel-0-64"].to_toml().replace("repose = [36, 39]", "repose = [36, 45]")
+    path = tmp_path / "mat.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match="repose"):
+        Material.from_toml(path)
+
+
+def test_field_env_refuses_a_bad_w1_and_infinite_commands():
+    from dreamfill.field import FieldEnv
+
+    for w1 in (0.0, -5.0, float("nan")):
+        with pytest.raises(ConfigError, match="w1"):
+            FieldEnv(w1=w1)
+    env = FieldEnv(seed=1)
+    env.reset()
+    with pytest.raises(ValueError, match="NaN or inf"):
+        env.step(np.array([np.inf, 0.0, 0.5]))

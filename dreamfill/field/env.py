@@ -7,6 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from dreamfill.errors import ConfigError
 from dreamfill.field.machines import MACHINES, Machine
 from dreamfill.field.materials import MATERIALS, Material
 from dreamfill.field.pile import make_piles, relax
@@ -42,6 +43,8 @@ class FieldEnv(gym.Env):
         if action_repeat < 1:
             raise ValueError(f"action_repeat must be ≥ 1, got {action_repeat}")
         self.action_repeat = int(action_repeat)
+        if not np.isfinite(w1) or w1 <= 0:
+            raise ConfigError(f"w1 = {w1!r}: expected a positive reward normaliser in kg")
         self.w1 = float(w1)
         self.observation_space = gym.spaces.Box(OBS_LOW, OBS_HIGH, dtype=np.float32)
         self.action_space = gym.spaces.Box(ACT_LOW, ACT_HIGH, dtype=np.float32)
@@ -72,8 +75,8 @@ class FieldEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         field = self.field
         a = np.asarray(action, dtype=np.float64).reshape(1, 3)
-        if np.isnan(a).any():
-            raise ValueError(f"NaN in action {action!r}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"non-finite (NaN or inf) action {action!r}; expected finite commands")
         for _ in range(self.action_repeat):
             field.step(a)
             if field.phase[0] != LOADING:

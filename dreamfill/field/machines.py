@@ -156,6 +156,12 @@ class Machine:
             raise ConfigError(f"{path}: field 'name' is {name!r}; expected a non-empty string")
         if values["tilt_min"] >= values["tilt_max"]:
             raise ConfigError(f"{path}: field 'tilt_min' must be below 'tilt_max'")
+        if values["bucket_pivot_height"] >= values["edge_length"]:
+            raise ConfigError(
+                f"{path}: 'bucket_pivot_height' {values['bucket_pivot_height']:g} m must be below "
+                f"'edge_length' {values['edge_length']:g} m (the flat bucket's edge touches the "
+                "ground below its pivot)"
+            )
         if not values["idle_speed"] < values["peak_torque_speed"] < values["rated_speed"]:
             raise ConfigError(
                 f"{path}: fields 'idle_speed' < 'peak_torque_speed' < 'rated_speed' expected, got "

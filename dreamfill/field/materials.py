@@ -75,6 +75,11 @@ class Material:
         if not isinstance(name, str) or not name:
             raise ConfigError(f"{path}: field 'name' is {name!r}; expected a non-empty string")
         material = cls(name=name, description=str(data.get("description", "")), **values)
+        if material.repose[1] > material.phi[1]:
+            raise ConfigError(
+                f"{path}: field 'repose' {material.repose} exceeds 'phi' {material.phi}; a loose "
+                "pile stands at most at its internal friction angle"
+            )
         if material.delta[1] > material.phi[1]:
             raise ConfigError(
                 f"{path}: field 'delta' {material.delta} exceeds 'phi' {material.phi}; "
