@@ -7,6 +7,7 @@ A user error (`UserError`) prints its message and exits non-zero, without a trac
 from __future__ import annotations
 
 import sys
+from typing import Annotated
 
 import typer
 
@@ -23,8 +24,26 @@ app = typer.Typer(
 
 
 @app.callback()
-def _root() -> None:
+def _root(
+    allow_range: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--allow-range",
+            help="widen a signal's accepted range for this run, e.g. f_lift=-400:2500 "
+            "(repeatable; same as DREAMFILL_ALLOW_RANGE, which every stage reading the data "
+            "needs)",
+        ),
+    ] = None,
+) -> None:
     """Bucket-filling controllers for wheel loaders, trained inside a learned world model."""
+    if allow_range:
+        import os
+
+        from dreamfill.logs.contract import ALLOW_RANGE_ENV, parse_overrides
+
+        text = ",".join([os.environ.get(ALLOW_RANGE_ENV, ""), *allow_range]).strip(",")
+        parse_overrides(text, "--allow-range")  # a clear error now, not in the middle of a run
+        os.environ[ALLOW_RANGE_ENV] = text
 
 
 for stage in (field, logs, worldmodel):
@@ -37,6 +56,10 @@ def main() -> None:
         app()
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    except (FileExistsError, NotADirectoryError, IsADirectoryError, PermissionError) as err:
+        # A path the user gave that cannot be written or read as asked.
+        print(f"error: {err.filename}: {err.strerror}", file=sys.stderr)
         sys.exit(2)
 
 

@@ -19,6 +19,7 @@ import polars as pl
 import torch
 
 from dreamfill.errors import CheckpointError, LogError
+from dreamfill.logs.contract import check_fill_identity
 from dreamfill.signals import (
     ACTIONS,
     FILTER_MAX_TIME,
@@ -313,7 +314,12 @@ class Sequences:
     """
 
     def __init__(self, fills: pl.DataFrame, normalizer: Normalizer, keep_raw: bool = True) -> None:
-        """Normalise once; `keep_raw=False` drops the signal-unit copies training never reads."""
+        """Normalise once; `keep_raw=False` drops the signal-unit copies training never reads.
+
+        The fillings' identity is checked first (`logs.contract`): sorting two fillings that
+        share an id would interleave them sample by sample.
+        """
+        check_fill_identity(fills.select("fill_id", "t"), "<fills>")
         fills = fills.sort(["fill_id", "t"])
         self.normalizer = normalizer
         ids = fills["fill_id"].to_numpy()

@@ -32,3 +32,48 @@ def read_toml(path: str | Path, what: str = "TOML file") -> dict[str, Any]:
         return tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"{path}: not a valid TOML file ({err})") from err
+
+
+def closest(name: str, known) -> str:
+    """' (did you mean X?)' for the known key closest to a misspelt `name`, or ''."""
+    import difflib
+
+    match = difflib.get_close_matches(str(name), [str(k) for k in known], n=1, cutoff=0.6)
+    return f" (did you mean {match[0]!r}?)" if match else ""
+
+
+def check_keys(path: str | Path, where: str, given, known) -> None:
+    """ConfigError for the first key of `given` not in `known`, suggesting the closest one.
+
+    `where` names the table, e.g. "[resample] " or "" for the top level.
+    """
+    known = list(known)
+    for key in given:
+        if key not in known:
+            raise ConfigError(
+                f"{path}: {where}unknown key {key!r}{closest(key, known)}; expected some of "
+                f"{sorted(known)}"
+            )
+
+
+def number(
+    path: str | Path,
+    name: str,
+    value: Any,
+    low: float = float("-inf"),
+    high: float = float("inf"),
+    unit: str = "",
+    low_open: bool = False,
+) -> float:
+    """A finite number (not a bool, not a string) in [low, high] (or (low, high] with
+    `low_open`); ConfigError naming the file, the field and the allowed form otherwise."""
+    import math
+
+    bracket = "(" if low_open else "["
+    allowed = f"a finite number in {bracket}{low:g}, {high:g}]{' ' + unit if unit else ''}"
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{path}: {name} is {value!r}; expected {allowed}")
+    value = float(value)
+    if not math.isfinite(value) or not (low < value if low_open else low <= value) or value > high:
+        raise ConfigError(f"{path}: {name} = {value:g} is outside {allowed}")
+    return value

@@ -99,3 +99,29 @@ def observation_index(name: str) -> int:
         return OBSERVATIONS.index(name)
     except ValueError:
         raise KeyError(f"unknown observation {name!r}; expected one of {OBSERVATIONS}") from None
+
+
+# The input contract's slack (dreamfill.logs.contract): recorded data may lie a little outside
+# a signal's [low, high] (sensor noise, calibration offsets, a valve's overshoot); data further
+# out is refused as a unit or export mistake. Wider ranges: DREAMFILL_ALLOW_RANGE / the CLI's
+# --allow-range.
+RANGE_TOLERANCE: dict[str, float] = {
+    "theta_tilt": 5.0,  # [deg] angle sensor offset after recalibration
+    "theta_lift": 5.0,  # [deg]
+    "f_tilt": 60.0,  # [kN] 5 % of the span: pressure-sensor noise and spikes
+    "f_lift": 80.0,  # [kN] 5 % of the span
+    "v": 0.5,  # [m/s] wheel-speed spikes at slip
+    "tau_pull": 20.0,  # [kNm] 5 % of the span
+    "u_tilt": 0.05,  # [1] valve command rounding
+    "u_lift": 0.05,  # [1]
+    "u_throttle": 0.05,  # [1]
+    "m": 1_000.0,  # [kg] weighing-system drift and tare error
+}
+"""Slack beyond each signal's [low, high] [signal units] that recorded data may show."""
+
+
+def accepted_range(name: str) -> tuple[float, float]:
+    """[low, high] that recorded data of signal `name` must lie in: its range ± its tolerance."""
+    s = SIGNALS[name]
+    tol = RANGE_TOLERANCE[name]
+    return s.low - tol, s.high + tol

@@ -205,7 +205,7 @@ def test_label_config_from_toml(tmp_path):
     assert config.quiet_time == 0.5 and config.min_mass == 100.0
     assert config.theta_tilt_exit == THETA_TILT_EXIT
     (tmp_path / "c.toml").write_text("quiet = 0.5\n")
-    with pytest.raises(ConfigError, match=r"unknown field\(s\) \['quiet'\]"):
+    with pytest.raises(ConfigError, match=r"unknown key 'quiet' \(did you mean 'quiet_time'\?\)"):
         LabelConfig.from_toml(tmp_path / "c.toml")
     (tmp_path / "c.toml").write_text('min_mass = "lots"\n')
     with pytest.raises(ConfigError, match=r"\['min_mass'\] must be numbers"):

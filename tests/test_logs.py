@@ -10,6 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from dreamfill.errors import LogError, UserError
+from dreamfill.logs.contract import COLUMN_SIGNAL
 from dreamfill.logs.log import (
     LOG_SCHEMA,
     LogGapWarning,
@@ -18,7 +19,7 @@ from dreamfill.logs.log import (
     read_log,
     write_log,
 )
-from dreamfill.signals import DT
+from dreamfill.signals import DT, SIGNALS
 
 
 def make_log(n=2000, seed=0, t0=1_700_000_000.0):
@@ -27,7 +28,9 @@ def make_log(n=2000, seed=0, t0=1_700_000_000.0):
     cols = {"t": t0 + np.arange(n) * DT}
     for name, dtype in LOG_SCHEMA.items():
         if dtype == pl.Float32():
-            cols[name] = np.cumsum(rng.normal(size=n)).astype(np.float32)
+            low, high = SIGNALS[COLUMN_SIGNAL[name]].low, SIGNALS[COLUMN_SIGNAL[name]].high
+            walk = np.cumsum(rng.normal(size=n)) * (high - low) / 200
+            cols[name] = np.clip(walk, low, high).astype(np.float32)  # in the signal's range
     cols["m_scale_valid"] = rng.random(n) < 0.3
     cols["machine"], cols["operator"], cols["site"] = ["L576"] * n, ["op-a"] * n, ["site-1"] * n
     return pl.DataFrame(cols).select(list(LOG_SCHEMA))

@@ -21,7 +21,7 @@ def _csv_frame(n=500):
     cols = {"t": 5.0 + np.arange(n) * DT}
     for name, dtype in LOG_SCHEMA.items():
         if dtype == pl.Float32() and name != "m_scale":
-            cols[name] = rng.normal(size=n).round(4)
+            cols[name] = rng.uniform(0, 1, n).round(4)  # inside every signal's range
     cols["m_scale"] = rng.uniform(0, 9000, n).round(1)
     cols["m_scale_valid"] = (rng.random(n) < 0.5).astype(int)
     return pl.DataFrame(cols)
@@ -132,7 +132,7 @@ def _truth(t):
         "f_tilt_n": 1e5 * np.cos(t),
         "f_lift_n": 2e5 + 1e5 * np.sin(2 * t),
         "v": 1.0 + 0.5 * np.sin(t),
-        "tau": 100 * np.cos(t),
+        "tau": 120 + 100 * np.cos(t),
         "u": (np.sin(3 * t), np.cos(3 * t), 0.5 + 0.5 * np.sin(t)),
     }
 

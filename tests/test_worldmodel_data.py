@@ -36,7 +36,7 @@ def synthetic_fills(
     u_lift = np.clip(k_lift * _sigmoid((t - t_on - 0.5) / 0.4), -1, 1)
     u_throttle = np.broadcast_to(throttle, (n, steps))
     theta_tilt = np.cumsum(12.0 * u_tilt * DT, axis=1)  # [deg]
-    theta_lift = np.cumsum(8.0 * u_lift * DT, axis=1)
+    theta_lift = np.minimum(np.cumsum(8.0 * u_lift * DT, axis=1), 60.0)  # the boom stops at 60°
     v = 1.2 * np.exp(-t / 1.5) + 0.25 * throttle / rho  # wheel speed [m/s], slows in the pile
     depth = np.cumsum(v * DT, axis=1)  # penetration [m]
     noise = rng.normal(0.0, 1.0, (4, n, steps))

@@ -27,7 +27,46 @@ def _warnings_as_lines():
                     typer.echo(f"warning: {w.message}", err=True)
 
 
+@contextmanager
+def _no_empty_dirs_on_failure(*paths: Path):
+    """Directories that the command creates for `paths` are removed again, if still empty,
+    when it fails: a failed command leaves no empty output folders."""
+    new: list[Path] = []
+    for p in paths:
+        p = Path(p).absolute()
+        while not p.exists() and p not in new:
+            new.append(p)
+            p = p.parent
+    try:
+        yield
+    except BaseException:
+        for d in sorted(new, key=lambda d: len(d.parts), reverse=True):
+            if d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
+        raise
+
+
+def _out_dir(out_dir: Path, option: str = "--out") -> Path:
+    """`--out` must name a directory (made if missing), not an existing file."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UserError(f"{option} {out_dir}: is a file; expected a directory to write into")
+    return out_dir
+
+
+def _out_file(out: Path, option: str = "--out") -> Path:
+    """`--out` must name a file to write, not a directory, inside no existing file."""
+    if out.is_dir():
+        raise UserError(f"{option} {out}: is a directory; expected a file name (.parquet)")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UserError(f"{option} {out}: {parent} is a file, not a directory")
+            break
+    return out
+
+
 def _target(out_dir: Path, source: Path) -> Path:
+    _out_dir(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     return out_dir / f"{source.stem if source.is_file() else source.name}.parquet"
 
@@ -51,7 +90,7 @@ def register(app: typer.Typer) -> None:
         from dreamfill.logs.importers import import_csv
 
         ids = {"machine": machine, "operator": operator, "site": site}
-        with _warnings_as_lines():
+        with _no_empty_dirs_on_failure(out), _warnings_as_lines():
             path, checker = import_csv(csv, _target(out, csv), ids)
         r = checker.report
         typer.echo(f"wrote {path}: {r.rows} samples, {r.gaps} gap(s), {r.dropouts} drop-out(s)")
@@ -71,7 +110,7 @@ def register(app: typer.Typer) -> None:
         from dreamfill.logs.importers import import_rosbag, read_mapping
 
         spec = read_mapping(mapping)
-        with _warnings_as_lines():
+        with _no_empty_dirs_on_failure(out), _warnings_as_lines():
             path, checker = import_rosbag(bag, spec, _target(out, bag), mapping)
         r = checker.report
         typer.echo(f"wrote {path}: {r.rows} samples, {r.gaps} gap(s), {r.dropouts} drop-out(s)")
@@ -104,12 +143,21 @@ def register(app: typer.Typer) -> None:
         if piles and not files:
             raise UserError(f"{piles}: no pile records (piles-*.parquet / .csv) found")
         records = pl.concat([read_pile_records(f) for f in files]) if files else None
+        _out_file(out)
         paths = log_files(logs)
         sidecar = out.with_suffix(".label.json")
+        if events is not None:
+            _out_file(events, "--events")
+            for other, what in ((out, "--out"), (sidecar, "the run's sidecar")):
+                if events.absolute() == other.absolute():
+                    raise UserError(
+                        f"--events {events}: the same file as {what}; pick another name"
+                    )
         for target in (out, sidecar):
             if target.exists():
                 raise UserError(f"{target}: exists already; not overwriting (remove it first)")
-        with _warnings_as_lines():
+        dirs = (out.parent, *([events.parent] if events is not None else []))
+        with _no_empty_dirs_on_failure(*dirs), _warnings_as_lines():
             stats = label_logs(paths, out, config, records, events)
         info = {
             "config": config_dict(config),
@@ -171,6 +219,7 @@ def register(app: typer.Typer) -> None:
             configs = PRESETS[preset]
         else:
             configs = (WorksiteConfig(site=site, machine=machine, hours=hours, seed=seed),)
+        _out_dir(out)
         start = time.perf_counter()
         total = 0
         for config in configs:
@@ -205,7 +254,9 @@ def register(app: typer.Typer) -> None:
 
         config = FillsConfig(machine=machine, operator=operator, material=material, n=n,
                              seed=seed, site=site)  # fmt: skip
-        fills = simulate_fills(config, out)
+        _out_file(out)
+        with _no_empty_dirs_on_failure(out.parent):
+            fills = simulate_fills(config, out)
         per = fills.group_by("fill_id").agg(pl.col("mass").first(), pl.col("duration").first())
         typer.echo(
             f"wrote {out}: {per.height} fillings, median {per['duration'].median():.2f} s, "

@@ -7,6 +7,7 @@ the file, the field and the allowed form, so a user can fix the file without rea
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,6 +45,19 @@ def _number(path: Path, name: str, value: Any, spec: FieldSpec) -> float:
     return value
 
 
+def _check_finite(path: Path, value: Any, where: str = "") -> None:
+    """Every number anywhere in `value` (extras and tables included) finite: NaN or inf in
+    an arm table would otherwise reach the field's solver."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _check_finite(path, v, f"{where}.{k}" if where else str(k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _check_finite(path, v, f"{where}[{i}]")
+    elif isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{path}: field {where!r} is {value}; expected a finite number")
+
+
 def parse_fields(
     path: Path, data: dict[str, Any], specs: dict[str, FieldSpec], extra: tuple[str, ...] = ()
 ) -> dict[str, Any]:
@@ -52,9 +66,14 @@ def parse_fields(
     Keys in `extra` are passed through unvalidated (the caller checks them); unknown keys are
     an error, so that a typo does not silently leave a default in place.
     """
-    unknown = sorted(set(data) - set(specs) - set(extra) - {"name", "description"})
+    known = [*specs, *extra, "name", "description"]
+    unknown = sorted(set(data) - set(known))
     if unknown:
-        raise ConfigError(f"{path}: unknown field(s) {unknown}; expected {sorted(specs)}")
+        raise ConfigError(
+            f"{path}: unknown field(s) {unknown}{errors.closest(unknown[0], known)}; expected "
+            f"{sorted(specs)}"
+        )
+    _check_finite(path, data)
     out: dict[str, Any] = {}
     for name, spec in specs.items():
         if name not in data:

@@ -11,6 +11,7 @@ from pathlib import Path
 import polars as pl
 
 from dreamfill.errors import LogError
+from dreamfill.logs.contract import check_fill_identity, check_plausible_fills, check_ranges
 from dreamfill.signals import ACTIONS, OBSERVATIONS
 
 PER_SAMPLE: dict[str, pl.DataType] = {
@@ -29,9 +30,17 @@ PER_FILL: dict[str, pl.DataType] = {
 FILLS_SCHEMA: dict[str, pl.DataType] = {"fill_id": pl.Int64(), **PER_SAMPLE, **PER_FILL}
 
 
-def validate_fills(df: pl.DataFrame, source: str | Path = "<fills>") -> pl.DataFrame:
-    """Check columns and dtypes; cast compatible numeric types; return columns in schema order."""
-    missing = [c for c in FILLS_SCHEMA if c not in df.columns]
+def validate_fills(
+    df: pl.DataFrame, source: str | Path = "<fills>", columns: list[str] | None = None
+) -> pl.DataFrame:
+    """Check columns and dtypes; cast compatible numeric types; return columns in schema order.
+
+    Then the input contract (`dreamfill.logs.contract`): no nulls, the signals' ranges, each
+    filling's identity and 15 ms timing, its per-fill metadata and plausible units.
+    `columns` limits all of it to some columns (`data summary` reads no signals).
+    """
+    schema = {c: d for c, d in FILLS_SCHEMA.items() if columns is None or c in columns}
+    missing = [c for c in schema if c not in df.columns]
     if missing:
         raise LogError(
             f"{source}: fills table lacks column(s) {missing}; expected {list(FILLS_SCHEMA)}"
@@ -39,20 +48,30 @@ def validate_fills(df: pl.DataFrame, source: str | Path = "<fills>") -> pl.DataF
     if df.height == 0:
         raise LogError(f"{source}: fills table has no rows")
     out = []
-    for name, dtype in FILLS_SCHEMA.items():
+    for name, dtype in schema.items():
         col = df.get_column(name)
         if dtype == pl.String() and col.dtype != pl.String():
             raise LogError(f"{source}: column {name!r} has dtype {col.dtype}, expected String")
         if dtype != pl.String() and not col.dtype.is_numeric():
             raise LogError(f"{source}: column {name!r} has dtype {col.dtype}, expected {dtype}")
-        out.append(col.cast(dtype))
+        try:
+            out.append(col.cast(dtype))
+        except pl.exceptions.PolarsError as err:  # e.g. a float fill_id, an integer overflow
+            raise LogError(f"{source}: column {name!r} does not fit {dtype} ({err})") from err
     result = pl.DataFrame(out)
-    numeric = [c for c, d in FILLS_SCHEMA.items() if d != pl.String()]
+    for name in schema:
+        nulls = result.get_column(name).is_null()
+        if nulls.any():
+            raise LogError(f"{source}: column {name!r} is empty (null) at row {nulls.arg_max()}")
+    numeric = [c for c, d in schema.items() if d != pl.String()]
     for name in numeric:
         finite = result.get_column(name).is_finite()
         if not finite.all():
             row = int((~finite).arg_max())
             raise LogError(f"{source}: column {name!r} has a NaN or inf value at row {row}")
+    check_ranges(result, source)
+    check_fill_identity(result, source)
+    check_plausible_fills(result, source)
     return result
 
 

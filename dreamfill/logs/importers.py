@@ -40,7 +40,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.csv as pacsv
 
-from dreamfill.errors import ConfigError, LogError, UserError, read_toml
+from dreamfill.errors import ConfigError, LogError, UserError, check_keys, number, read_toml
 from dreamfill.logs.log import (
     CHUNK_ROWS,
     IDENTIFIERS,
@@ -74,6 +74,42 @@ def _parse_header(path: Path, names: list[str]) -> dict[str, str]:
             )
         out[raw] = name
     return out
+
+
+_ENCODING_HINT = (
+    "expected UTF-8 text, with or without a byte-order mark (Excel: save as 'CSV UTF-8 "
+    "(comma delimited)'; or convert, e.g. `iconv -f latin1 -t utf-8`)"
+)
+
+
+def _read_header(path: Path) -> list[str]:
+    """The header row's cells, decoded as UTF-8 (a BOM is dropped); LogError otherwise."""
+    with path.open("rb") as fh:
+        head = fh.read(1 << 16)
+    if head.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise LogError(f"{path}: UTF-16 text (Excel 'Unicode text'); {_ENCODING_HINT}")
+    line = head.split(b"\n", 1)[0]
+    try:
+        text = line.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise LogError(
+            f"{path}: header is not UTF-8 (byte {line[err.start]:#04x} at offset {err.start}); "
+            f"{_ENCODING_HINT}"
+        ) from None
+    header = next(csv.reader([text.rstrip("\r")]), [])
+    if len(header) == 1 and ";" in header[0]:
+        raise LogError(
+            f"{path}: the header looks ';'-separated ({header[0][:60]!r}); expected "
+            "comma-separated values with '.' as the decimal point"
+        )
+    return header
+
+
+def _csv_problem(err: Exception) -> str:
+    """pyarrow's CSV error, with what dreamfill expects."""
+    if "UTF8" in str(err) or "UTF-8" in str(err):
+        return f"{err}; {_ENCODING_HINT}"
+    return f"{err}; expected one value per header column on every line"
 
 
 def _cast_column(path: Path, df: pl.DataFrame, name: str, dtype, row0: int) -> pl.Series:
@@ -113,8 +149,7 @@ def import_csv(
         raise LogError(f"{csv_path}: no such CSV file")
     if csv_path.stat().st_size == 0:
         raise LogError(f"{csv_path}: empty file; expected a CSV with a header row")
-    with csv_path.open(newline="") as fh:
-        header = next(csv.reader(fh), [])
+    header = _read_header(csv_path)
     try:
         # Every column as text: values are parsed below, so errors can name the row.
         reader = pacsv.open_csv(
@@ -125,8 +160,25 @@ def import_csv(
             ),
         )
     except pa.ArrowInvalid as err:
-        raise LogError(f"{csv_path}: not a readable CSV ({err})") from err
+        raise LogError(f"{csv_path}: not a readable CSV ({_csv_problem(err)})") from err
     names = _parse_header(csv_path, reader.schema.names)
+    seen: dict[str, str] = {}
+    for raw, name in names.items():
+        if name in seen:
+            raise LogError(
+                f"{csv_path}: the header names column {name!r} twice ({seen[name]!r} and "
+                f"{raw!r}); expected each column once"
+            )
+        seen[name] = raw
+    if len(names) != len(reader.schema.names):
+        twice = sorted({n for n in reader.schema.names if reader.schema.names.count(n) > 1})
+        raise LogError(f"{csv_path}: the header repeats column(s) {twice}; expected each once")
+    if identifiers and set(identifiers) & set(names.values()):
+        both = sorted(set(identifiers) & set(names.values()))
+        raise LogError(
+            f"{csv_path}: {both} given both as a CSV column and as an option "
+            f"(--{' --'.join(both)}); drop one (the column is not overridden)"
+        )
     given = set(names.values()) | set(identifiers)
     missing = [c for c in LOG_SCHEMA if c not in given]
     extra = [raw for raw, c in names.items() if c not in LOG_SCHEMA]
@@ -146,8 +198,7 @@ def import_csv(
                 break
             except pa.ArrowInvalid as err:
                 raise LogError(
-                    f"{csv_path}: broken CSV after row {checker.rows} ({err}); "
-                    "expected one value per header column on every line"
+                    f"{csv_path}: broken CSV after row {checker.rows} ({_csv_problem(err)})"
                 ) from err
             raw = pl.from_arrow(pa.Table.from_batches([batch])).rename(names)
             df = pl.DataFrame(
@@ -195,49 +246,74 @@ class BagMapping:
     """Take time from the message's header.stamp instead of the bag's receive time."""
 
 
+MAX_AGE_LIMIT = 60.0
+"""[s] largest `[resample] max_age`: holding a value longer hides a dead sensor."""
+
+
 def read_mapping(path: str | Path) -> BagMapping:
-    """Parse and check a mapping TOML (see the module docstring for the form)."""
+    """Parse and check a mapping TOML (see the module docstring for the form).
+
+    Every table and key is checked: unknown keys are an error suggesting the closest known
+    one, numbers must be finite, `use_header_stamp` a true/false (not the string "false").
+    """
     path = Path(path)
     doc = read_toml(path, "mapping file")
+    check_keys(path, "", doc, ("signals", "identifiers", "resample"))
     needed = [*SIGNAL_COLUMNS, "m_scale", "m_scale_valid"]
     table = doc.get("signals", {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: [signals] must be a table of [signals.<column>] tables")
     missing = [c for c in needed if c not in table]
     if missing:
         raise ConfigError(f"{path}: [signals] lacks {missing}; each needs topic and field")
-    unknown = [c for c in table if c not in needed]
-    if unknown:
-        raise ConfigError(f"{path}: [signals] has unknown column(s) {unknown}; expected {needed}")
+    check_keys(path, "[signals] ", table, needed)
     signals = {}
     for name in needed:
         entry = table[name]
-        try:
-            signals[name] = SignalSource(
-                topic=str(entry["topic"]),
-                field=str(entry["field"]),
-                scale=float(entry.get("scale", 1.0)),
-                offset=float(entry.get("offset", 0.0)),
-            )
-        except (KeyError, TypeError, ValueError) as err:
-            raise ConfigError(
-                f'{path}: [signals.{name}] needs topic = "..." and field = "..." '
-                f"(optional numbers scale, offset); problem: {err!r}"
-            ) from err
+        where = f"[signals.{name}]"
+        if not isinstance(entry, dict):
+            raise ConfigError(f'{path}: {where} must be a table: topic = "...", field = "..."')
+        check_keys(path, f"{where} ", entry, ("topic", "field", "scale", "offset"))
+        for key in ("topic", "field"):
+            if not isinstance(entry.get(key), str) or not entry[key].strip():
+                raise ConfigError(
+                    f'{path}: {where} {key} is {entry.get(key)!r}; expected {key} = "..." '
+                    "(optional numbers scale, offset)"
+                )
+        scale = number(path, f"{where} scale", entry.get("scale", 1.0))
+        if scale == 0:
+            raise ConfigError(f"{path}: {where} scale = 0 would erase the signal")
+        signals[name] = SignalSource(
+            topic=entry["topic"],
+            field=entry["field"],
+            scale=scale,
+            offset=number(path, f"{where} offset", entry.get("offset", 0.0)),
+        )
     ids = doc.get("identifiers", {})
-    missing_ids = [k for k in IDENTIFIERS if not isinstance(ids.get(k), str)]
+    if not isinstance(ids, dict):
+        raise ConfigError(f"{path}: [identifiers] must be a table of machine, operator, site")
+    check_keys(path, "[identifiers] ", ids, IDENTIFIERS)
+    missing_ids = [k for k in IDENTIFIERS if not isinstance(ids.get(k), str) or not ids[k]]
     if missing_ids:
-        raise ConfigError(f"{path}: [identifiers] lacks {missing_ids} (strings)")
+        raise ConfigError(f"{path}: [identifiers] lacks {missing_ids} (non-empty strings)")
     resample = doc.get("resample", {})
-    try:
-        max_age = float(resample.get("max_age", 0.1))
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"{path}: [resample] max_age must be seconds ({err})") from err
-    if max_age < DT:
-        raise ConfigError(f"{path}: [resample] max_age = {max_age} s is below the 15 ms tick")
+    if not isinstance(resample, dict):
+        raise ConfigError(f"{path}: [resample] must be a table (max_age, use_header_stamp)")
+    check_keys(path, "[resample] ", resample, ("max_age", "use_header_stamp"))
+    max_age = number(
+        path, "[resample] max_age", resample.get("max_age", 0.1), DT, MAX_AGE_LIMIT, "s"
+    )
+    header_stamp = resample.get("use_header_stamp", False)
+    if not isinstance(header_stamp, bool):
+        raise ConfigError(
+            f"{path}: [resample] use_header_stamp is {header_stamp!r}; expected true or false "
+            "(without quotes)"
+        )
     return BagMapping(
         signals=signals,
         identifiers={k: ids[k] for k in IDENTIFIERS},
         max_age=max_age,
-        use_header_stamp=bool(resample.get("use_header_stamp", False)),
+        use_header_stamp=header_stamp,
     )
 
 
@@ -296,7 +372,14 @@ def import_rosbag(
             conns = [c for c in reader.connections if c.topic in by_topic]
             for conn, timestamp, raw in reader.messages(connections=conns):
                 msg = reader.deserialize(raw, conn.msgtype)
-                stamp = _stamp(msg) if mapping.use_header_stamp else timestamp
+                try:
+                    stamp = _stamp(msg) if mapping.use_header_stamp else timestamp
+                except AttributeError:
+                    raise LogError(
+                        f"{bag}: topic {conn.topic!r} ({conn.msgtype}) has no header.stamp; "
+                        f"set [resample] use_header_stamp = false in {mapping_path} (the "
+                        "bag's receive time)"
+                    ) from None
                 for name, src, get in by_topic[conn.topic]:
                     try:
                         value = float(get(msg))
@@ -310,6 +393,11 @@ def import_rosbag(
                     series[name][1].append(value * src.scale + src.offset)
     except AnyReaderError as err:
         raise LogError(f"{bag}: not a readable ROS 2 bag ({err})") from err
+    except (FileNotFoundError, NotADirectoryError) as err:  # no metadata.yaml: not a bag
+        raise LogError(
+            f"{bag}: not a readable ROS 2 bag ({err}); expected a bag directory with "
+            "metadata.yaml and its .db3 or .mcap file(s)"
+        ) from err
     empty = [c for c, (ts, _) in series.items() if not ts]
     if empty:
         raise LogError(f"{bag}: no messages for column(s) {empty}")

@@ -27,7 +27,7 @@ import numpy as np
 import polars as pl
 from tqdm import tqdm
 
-from dreamfill.errors import ConfigError, LogError, read_toml
+from dreamfill.errors import ConfigError, LogError, check_keys, number, read_toml
 from dreamfill.logs.fills import FILLS_SCHEMA, PER_SAMPLE, validate_fills
 from dreamfill.logs.log import GapReport, iter_log
 from dreamfill.signals import DT, F_LIFT_PENETRATION, THETA_TILT_EXIT
@@ -68,6 +68,20 @@ class LabelConfig:
     """A weighing below this [kg] is an empty bucket (an approach given up): no filling. Kept
     tiny: a badly curled bucket with 40 kg is still a filling; §5.1's filter drops it later."""
 
+    def __post_init__(self) -> None:
+        self.check("LabelConfig")
+
+    def check(self, source: str | Path) -> None:
+        """Every threshold finite and physically sensible, min < max; ConfigError naming
+        `source` and the field otherwise (a time of 1e9 s would allocate hundreds of GiB)."""
+        for name, (low, high, unit, low_open) in _LABEL_BOUNDS.items():
+            number(source, f"field {name!r}", getattr(self, name), low, high, unit, low_open)
+        if self.min_loading_time >= self.max_loading_time:
+            raise ConfigError(
+                f"{source}: min_loading_time = {self.min_loading_time:g} s must be below "
+                f"max_loading_time = {self.max_loading_time:g} s"
+            )
+
     def samples(self, seconds: float) -> int:
         return int(round(seconds / DT))
 
@@ -76,14 +90,30 @@ class LabelConfig:
         """Thresholds from a TOML file of `name = number` lines (any subset of the fields)."""
         path = Path(path)
         doc = read_toml(path, "labeller config")
-        names = [f.name for f in fields(cls)]
-        unknown = [k for k in doc if k not in names]
-        if unknown:
-            raise ConfigError(f"{path}: unknown field(s) {unknown}; expected some of {names}")
-        bad = [k for k, v in doc.items() if isinstance(v, bool) or not isinstance(v, int | float)]
-        if bad:
-            raise ConfigError(f"{path}: field(s) {bad} must be numbers (signal units, seconds)")
-        return cls(**{k: float(v) for k, v in doc.items()})
+        check_keys(path, "", doc, [f.name for f in fields(cls)])
+        values = {k: number(path, f"field {k!r}", v) for k, v in doc.items()}
+        try:
+            return cls(**values)
+        except ConfigError as err:  # name the file, not the class
+            raise ConfigError(f"{path}{str(err).removeprefix('LabelConfig')}") from None
+
+
+_LABEL_BOUNDS: dict[str, tuple[float, float, str, bool]] = {
+    # field: (low, high, unit, low excluded)
+    "f_lift_penetration": (0.0, 1200.0, "kN", True),
+    "theta_tilt_exit": (0.0, 70.0, "deg", True),
+    "theta_lift_max": (-10.0, 60.0, "deg", True),
+    "theta_tilt_flat": (0.0, 70.0, "deg", True),
+    "quiet_time": (0.0, 60.0, "s", False),
+    "v_approach": (-2.0, 5.0, "m/s", False),
+    "approach_time": (0.0, 60.0, "s", False),
+    "min_loading_time": (0.0, 600.0, "s", False),
+    "max_loading_time": (0.0, 600.0, "s", True),
+    "max_weigh_delay": (0.0, 600.0, "s", True),
+    "min_mass": (0.0, 20_000.0, "kg", False),
+}
+"""Bounds of the labeller's thresholds: the signals' ranges, and times up to minutes (the
+labeller holds a carried-over tail of max_loading_time + max_weigh_delay in memory)."""
 
 
 @dataclass

@@ -25,6 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dreamfill.errors import LogError, UserError
+from dreamfill.logs.contract import check_ranges
 from dreamfill.signals import ACTIONS, DT, OBSERVATIONS, UNITS
 
 FORMAT = "dreamfill-log/1"
@@ -261,7 +262,8 @@ def _check_schema(path: Path, schema: pa.Schema) -> None:
 
 
 def validate_rows(df: pl.DataFrame, source: str | Path, row0: int = 0) -> None:
-    """Per-row checks: no nulls, no NaN/inf. Rows are numbered from `row0`."""
+    """Per-row checks: no nulls, no NaN/inf, every signal in its range (`logs.contract`; the
+    weighing only where valid). Rows are numbered from `row0`."""
     floats = [c for c, d in LOG_SCHEMA.items() if d in (pl.Float32(), pl.Float64())]
     # One pass over the chunk; the slower search for the bad row only runs on failure.
     ok = df.select(
@@ -276,6 +278,7 @@ def validate_rows(df: pl.DataFrame, source: str | Path, row0: int = 0) -> None:
         if not ok[f"finite:{name}"]:
             row = row0 + int((~df.get_column(name).is_finite()).arg_max())
             raise LogError(f"{source}: column {name!r} has a NaN or inf value at row {row}")
+    check_ranges(df, source, row0, only_where={"m_scale": "m_scale_valid"})
 
 
 def _check_steps(path: Path, t: np.ndarray, t_prev: float | None, row0: int) -> np.ndarray:

@@ -7,7 +7,7 @@ from pathlib import Path
 import polars as pl
 
 from dreamfill.errors import LogError
-from dreamfill.logs.fills import FILLS_SCHEMA, PER_FILL
+from dreamfill.logs.fills import FILLS_SCHEMA, PER_FILL, validate_fills
 from dreamfill.signals import FILTER_MAX_TIME, FILTER_MIN_MASS
 
 QUANTILES = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
@@ -18,9 +18,9 @@ def per_fill(path: str | Path) -> pl.DataFrame:
     path = Path(path)
     if not path.is_file():
         raise LogError(f"{path}: no such fills file")
+    columns = ["fill_id", "t", *PER_FILL]
     try:
-        lazy = pl.scan_parquet(path)
-        names = lazy.collect_schema().names()
+        names = pl.scan_parquet(path).collect_schema().names()
     except Exception as err:  # polars raises several error types for broken files
         raise LogError(f"{path}: not a readable Parquet file ({err})") from err
     missing = [c for c in FILLS_SCHEMA if c not in names]
@@ -28,14 +28,15 @@ def per_fill(path: str | Path) -> pl.DataFrame:
         raise LogError(
             f"{path}: fills table lacks column(s) {missing}; expected {list(FILLS_SCHEMA)}"
         )
-    table = (
-        lazy.group_by("fill_id", maintain_order=True)
-        .agg([pl.col(c).first() for c in PER_FILL] + [pl.len().alias("samples")])
-        .collect()
+    try:
+        df = pl.read_parquet(path, columns=columns)
+    except Exception as err:
+        raise LogError(f"{path}: not a readable Parquet file ({err})") from err
+    # The input contract on what the summary reads: types, nulls, mass range, fill identity.
+    df = validate_fills(df, path, columns=columns)
+    return df.group_by("fill_id", maintain_order=True).agg(
+        [pl.col(c).first() for c in PER_FILL] + [pl.len().alias("samples")]
     )
-    if table.height == 0:
-        raise LogError(f"{path}: fills table has no rows")
-    return table
 
 
 def _distribution(values: pl.Series, unit: str) -> str:

@@ -425,6 +425,11 @@ def simulate_fills(config: FillsConfig, out: str | Path, progress: bool = True) 
     if config.n < 1:
         raise ConfigError(f"--n {config.n}: expected at least one filling")
     out = Path(out)
+    if out.with_suffix(".json") == out:
+        raise UserError(
+            f"--out {out}: its sidecar {out.with_suffix('.json')} would be the same file; "
+            "name the fills file *.parquet"
+        )
     for target in (out, out.with_suffix(".json")):
         if target.exists():
             raise UserError(f"{target}: exists already; not overwriting (remove it or pick --out)")
