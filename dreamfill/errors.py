@@ -77,3 +77,24 @@ def number(
     if not math.isfinite(value) or not (low < value if low_open else low <= value) or value > high:
         raise ConfigError(f"{path}: {name} = {value:g} is outside {allowed}")
     return value
+
+
+def check_out_dir(path: str | Path, option: str = "--out") -> Path:
+    """An output option that must name a directory (made later if missing), not a file."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{option} {path}: is a file; expected a directory to write into")
+    return path
+
+
+def check_out_file(path: str | Path, option: str = "--out") -> Path:
+    """An output option that must name a file to write, not a directory, under no file."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{option} {path}: is a directory; expected a file name (.parquet)")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UserError(f"{option} {path}: {parent} is a file, not a directory")
+            break
+    return path

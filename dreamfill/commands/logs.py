@@ -11,7 +11,7 @@ from typing import Annotated
 import polars as pl
 import typer
 
-from dreamfill.errors import UserError
+from dreamfill.errors import UserError, check_out_dir, check_out_file
 
 
 @contextmanager
@@ -46,27 +46,8 @@ def _no_empty_dirs_on_failure(*paths: Path):
         raise
 
 
-def _out_dir(out_dir: Path, option: str = "--out") -> Path:
-    """`--out` must name a directory (made if missing), not an existing file."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise UserError(f"{option} {out_dir}: is a file; expected a directory to write into")
-    return out_dir
-
-
-def _out_file(out: Path, option: str = "--out") -> Path:
-    """`--out` must name a file to write, not a directory, inside no existing file."""
-    if out.is_dir():
-        raise UserError(f"{option} {out}: is a directory; expected a file name (.parquet)")
-    for parent in out.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise UserError(f"{option} {out}: {parent} is a file, not a directory")
-            break
-    return out
-
-
 def _target(out_dir: Path, source: Path) -> Path:
-    _out_dir(out_dir)
+    check_out_dir(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     return out_dir / f"{source.stem if source.is_file() else source.name}.parquet"
 
@@ -143,11 +124,11 @@ def register(app: typer.Typer) -> None:
         if piles and not files:
             raise UserError(f"{piles}: no pile records (piles-*.parquet / .csv) found")
         records = pl.concat([read_pile_records(f) for f in files]) if files else None
-        _out_file(out)
+        check_out_file(out)
         paths = log_files(logs)
         sidecar = out.with_suffix(".label.json")
         if events is not None:
-            _out_file(events, "--events")
+            check_out_file(events, "--events")
             for other, what in ((out, "--out"), (sidecar, "the run's sidecar")):
                 if events.absolute() == other.absolute():
                     raise UserError(
@@ -219,7 +200,7 @@ def register(app: typer.Typer) -> None:
             configs = PRESETS[preset]
         else:
             configs = (WorksiteConfig(site=site, machine=machine, hours=hours, seed=seed),)
-        _out_dir(out)
+        check_out_dir(out)
         start = time.perf_counter()
         total = 0
         for config in configs:
@@ -254,7 +235,7 @@ def register(app: typer.Typer) -> None:
 
         config = FillsConfig(machine=machine, operator=operator, material=material, n=n,
                              seed=seed, site=site)  # fmt: skip
-        _out_file(out)
+        check_out_file(out)
         with _no_empty_dirs_on_failure(out.parent):
             fills = simulate_fills(config, out)
         per = fills.group_by("fill_id").agg(pl.col("mass").first(), pl.col("duration").first())

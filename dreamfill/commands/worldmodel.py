@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from dreamfill.errors import ConfigError, UserError
+from dreamfill.errors import ConfigError, UserError, check_out_dir
 
 # torch and the world model are imported inside the commands: `dreamfill --help` and the other
 # stages' commands should not pay for loading torch.
@@ -63,7 +64,12 @@ def register(app: typer.Typer) -> None:
         from dreamfill.logs.fills import read_fills
         from dreamfill.worldmodel.checkpoint import LAST, load_checkpoint
         from dreamfill.worldmodel.presets import load_preset, preset_toml
-        from dreamfill.worldmodel.train import TrainConfig, train
+        from dreamfill.worldmodel.train import TrainConfig, resolve_device, train
+
+        check_out_dir(out)
+        resolve_device(device)  # a clear error before any data is read
+        if max_batches is not None and max_batches < 1:
+            raise ConfigError(f"--max-batches {max_batches}: expected at least 1")
 
         if resume and preset is None:
             saved = load_checkpoint(out / LAST)
@@ -103,7 +109,12 @@ def register(app: typer.Typer) -> None:
                 f"{state} after {result.epochs} epochs"
                 + (" (early stopping)" if result.stopped_early else "")
                 + f"; best held-out NLL {result.best_nll:.4f} nats per predicted value; "
-                f"{result.samples_per_s:,.0f} samples/s; model in {out / 'best'}"
+                f"{result.samples_per_s:,.0f} samples/s; "
+                + (
+                    f"model in {out / 'best'}"
+                    if (out / "best").is_dir()
+                    else f"state in {out / LAST}"
+                )
             )
 
     @app.command("eval-wm")
@@ -140,6 +151,9 @@ def register(app: typer.Typer) -> None:
         )
         from dreamfill.worldmodel.train import resolve_device
 
+        check_out_dir(out)
+        if not math.isfinite(kappa) or kappa < 0:
+            raise ConfigError(f"--kappa {kappa}: expected a finite temperature >= 0")
         metrics_path = out / "metrics.json"
         if metrics_path.exists() and not overwrite:
             raise UserError(f"{metrics_path}: already exists; pass --overwrite to replace it")

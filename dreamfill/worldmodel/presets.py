@@ -7,9 +7,10 @@ fields); `base = "quick"` at the top starts from a named preset and overrides wh
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
-from dreamfill.errors import ConfigError, read_toml
+from dreamfill.errors import ConfigError, closest, read_toml
 from dreamfill.worldmodel.model import ModelConfig
 from dreamfill.worldmodel.train import TrainConfig
 
@@ -69,7 +70,8 @@ def _override(config, table, path: Path, section: str):
     for key, value in table.items():
         if key not in fields:
             raise ConfigError(
-                f"{path}: [{section}] has unknown field {key!r}; expected one of {list(fields)}"
+                f"{path}: [{section}] has unknown field {key!r}{closest(key, fields)}; expected "
+                f"one of {list(fields)}"
             )
         expected = type(getattr(config, key))
         ok = isinstance(value, expected) or (expected is float and isinstance(value, int))
@@ -77,12 +79,30 @@ def _override(config, table, path: Path, section: str):
             raise ConfigError(
                 f"{path}: [{section}] field {key!r} = {value!r}, expected a {expected.__name__}"
             )
+    for key, value in table.items():  # numbers finite and in range (NaN, inf, -5 units)
+        low, high = _LIMITS.get(key, (-math.inf, math.inf))
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            if not (math.isfinite(value) and low <= value <= high):
+                raise ConfigError(
+                    f"{path}: [{section}] field {key!r} = {value!r}; expected a finite number"
+                    + (f" in [{low:g}, {high:g}]" if math.isfinite(low) else "")
+                )
     try:
-        return dataclasses.replace(
+        out = dataclasses.replace(
             config, **{k: type(getattr(config, k))(v) for k, v in table.items()}
         )
     except ConfigError as err:
         raise ConfigError(f"{path}: [{section}] {err}") from err
+    if section == "model" and not out.log_sigma_min < out.log_sigma_max:
+        raise ConfigError(f"{path}: [model] log_sigma_min must be below log_sigma_max")
+    return out
+
+
+_LIMITS: dict[str, tuple[float, float]] = {
+    "hidden_size": (1, 16_384),
+    "n_mixtures": (1, 64),
+}
+"""Bounds of preset fields that their configs do not check themselves."""
 
 
 def preset_toml(model: ModelConfig, train: TrainConfig) -> str:

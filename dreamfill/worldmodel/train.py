@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -164,11 +165,18 @@ def corrupt_observations(inputs: torch.Tensor, std: float, seed: int) -> torch.T
 
 def resolve_device(device: str) -> torch.device:
     """'cpu', 'cuda' or 'cuda:N'; a clear error when CUDA is asked for and absent."""
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device {device!r} asked for, but no CUDA device is available")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):  # 'tpu', 'gpu0': not a torch device string at all
+        raise ConfigError(f"device {device!r}: expected 'cpu' or 'cuda[:N]'") from None
     if dev.type not in ("cpu", "cuda"):
         raise ConfigError(f"device {device!r}: expected 'cpu' or 'cuda[:N]'")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device {device!r} asked for, but no CUDA device is available")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ConfigError(
+            f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)"
+        )
     return dev
 
 
@@ -410,8 +418,18 @@ def train(
             raise CheckpointError(f"{last_dir}: resumed with another config ({'; '.join(diff)})")
         state = load_training_state(last_dir, map_location=str(dev))
         model.load_state_dict(ckpt.model.state_dict())
-        optimizer.load_state_dict(state["optimizer"])
-        loop = {k: state["loop"][k] for k in loop}
+        try:
+            optimizer.load_state_dict(state["optimizer"])
+            loop = {k: state["loop"][k] for k in loop}
+            if not all(
+                isinstance(v, int | float) and not isinstance(v, bool) for v in loop.values()
+            ):
+                raise TypeError(f"loop state {loop} holds non-numbers")
+        except (KeyError, TypeError, ValueError, IndexError) as err:
+            raise CheckpointError(
+                f"{last_dir}: malformed training state ({err!r}); expected the optimizer and loop "
+                "state train-wm saves (start a new run with another --out)"
+            ) from err
         history = list(ckpt.meta.get("history", []))
         if d.main:
             log(f"resumed from {last_dir} at epoch {loop['epoch']}, batch {loop['batch']}")
@@ -449,6 +467,15 @@ def train(
             directory, model, normalizer, config, extra, training_state=state, overwrite=True
         )
 
+    # SIGTERM (a job scheduler's stop) is handled like SIGINT: finish the batch, save last/
+    # with the training state, return unfinished (resume with --resume).
+    stop_signal: list[int] = []
+    handlers = {}
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        try:
+            handlers[signum] = signal.signal(signum, lambda n, _f: stop_signal.append(n))
+        except ValueError:  # not the main thread: signals stay with the caller
+            pass
     done_batches, samples, t_start = 0, 0, time.perf_counter()
     stopped_early = loop["bad_epochs"] >= config.patience
     finished = stopped_early or loop["epoch"] >= config.max_epochs
@@ -477,12 +504,15 @@ def train(
             with autocast(config.precision, dev):
                 mixture, _ = ddp_model(inputs)
             nll_x, nll_m, values = sequence_nll(mixture, batch, coding)
-            g_nll_x, g_nll_m, g_values, g_steps = _all_sum(
-                [nll_x.item(), nll_m.item(), values, float(batch.mask.sum())], d, dev
+            g_nll_x, g_nll_m, g_values, g_steps, g_stop = _all_sum(
+                [nll_x.item(), nll_m.item(), values, float(batch.mask.sum()), len(stop_signal)],
+                d,
+                dev,
             )
             if not math.isfinite(g_nll_x + g_nll_m):
                 ids = train_seqs.fill_ids[index].tolist()
                 bar.close()
+                _restore(handlers)
                 raise TrainingDiverged(
                     f"loss became {g_nll_x + g_nll_m} at epoch {epoch + 1}, batch "
                     f"{loop['batch'] + 1} (fill ids {ids}); the last good checkpoint in "
@@ -509,10 +539,13 @@ def train(
             every = config.checkpoint_every
             if every and loop["step"] % every == 0 and loop["batch"] < len(batches):
                 save(last_dir, True)
-            if max_batches is not None and done_batches >= max_batches:
+            if g_stop or (max_batches is not None and done_batches >= max_batches):
                 bar.close()
                 save(last_dir, True)
                 _close(writer, d)
+                _restore(handlers)
+                if g_stop and d.main:
+                    log(f"stopped by a signal; saved {last_dir} (continue with --resume)")
                 return TrainResult(
                     out, loop["epoch"], loop["best_nll"], False, False, _rate(samples, t_start)
                 )
@@ -545,9 +578,16 @@ def train(
         if d.world > 1:
             dist.barrier()
     _close(writer, d)
+    _restore(handlers)
     return TrainResult(
         out, loop["epoch"], loop["best_nll"], True, stopped_early, _rate(samples, t_start)
     )
+
+
+def _restore(handlers: dict) -> None:
+    """Put back the signal handlers `train` replaced."""
+    for signum, handler in handlers.items():
+        signal.signal(signum, handler)
 
 
 def _rate(samples: int, t_start: float) -> float:
