@@ -18,7 +18,7 @@ import numpy as np
 import polars as pl
 import torch
 
-from dreamfill.errors import CheckpointError, LogError
+from dreamfill.errors import CheckpointError, ConfigError, LogError
 from dreamfill.logs.contract import check_fill_identity
 from dreamfill.signals import (
     ACTIONS,
@@ -243,9 +243,9 @@ def split_fills(
     fillings; both sides keep at least one group.
     """
     if by not in SPLIT_BY:
-        raise ValueError(f"split by {by!r}; expected one of {SPLIT_BY}")
+        raise ConfigError(f"split by {by!r}; expected one of {SPLIT_BY}")
     if not 0.0 < test_fraction < 1.0:
-        raise ValueError(f"test_fraction must be in (0, 1), got {test_fraction}")
+        raise ConfigError(f"test_fraction must be in (0, 1), got {test_fraction}")
     keys = {"fill": ["fill_id"], "pile": ["site", "pile"], "site": ["site"]}[by]
     per_fill = fills.group_by("fill_id", maintain_order=True).agg(
         [pl.col(k).first() for k in keys if k != "fill_id"]

@@ -375,3 +375,12 @@ def test_directory_that_is_not_a_bag(tmp_path, capsys, monkeypatch):
                        "--out", tmp_path / "logs")  # fmt: skip
     assert code == 2 and err.startswith("error: ") and "not a readable ROS 2 bag" in err
     assert not (tmp_path / "logs").exists()
+
+
+def test_messages_print_plain_numbers(tmp_path, log_df):
+    t = log_df["t"].to_numpy().copy()
+    t[7] = t[6]
+    write_log(log_df.with_columns(t=pl.Series(t)), tmp_path / "d.parquet")
+    with pytest.raises(LogError, match="duplicate timestamp at row 7") as err:
+        read_log(tmp_path / "d.parquet")
+    assert "np.float64" not in str(err.value) and f"t={float(t[7])!r}" in str(err.value)

@@ -262,3 +262,19 @@ def test_example_mapping_shipped_with_the_package_parses():
         c for c in LOG_SCHEMA if c not in ("t", "machine", "operator", "site")
     }
     assert mapping.signals["theta_tilt"].scale == pytest.approx(180 / np.pi)
+
+
+def test_rosbag_header_stamp_on_messages_without_a_header(tmp_path):
+    bag = write_bag(tmp_path / "bag", StoragePlugin.MCAP, seconds=1.0)
+    text = MAPPING.replace("max_age = 0.1", "max_age = 0.1\nuse_header_stamp = true")
+    (tmp_path / "map.toml").write_text(text)
+    with pytest.raises(LogError, match="has no header.stamp; set \\[resample\\] use_header"):
+        import_rosbag(bag, read_mapping(tmp_path / "map.toml"), tmp_path / "log.parquet")
+    assert not (tmp_path / "log.parquet").exists()
+
+
+def test_rosbag_in_si_units_without_scale_is_refused(tmp_path):
+    bag = write_bag(tmp_path / "bag", StoragePlugin.MCAP, seconds=1.0)
+    (tmp_path / "map.toml").write_text(MAPPING.replace(", scale = 0.001", ""))
+    with pytest.raises(LogError, match="kN expected, were these N"):
+        import_rosbag(bag, read_mapping(tmp_path / "map.toml"), tmp_path / "log.parquet")

@@ -88,7 +88,7 @@ def _read_header(path: Path) -> list[str]:
         head = fh.read(1 << 16)
     if head.startswith((b"\xff\xfe", b"\xfe\xff")):
         raise LogError(f"{path}: UTF-16 text (Excel 'Unicode text'); {_ENCODING_HINT}")
-    line = head.split(b"\n", 1)[0]
+    line = (head.splitlines() or [b""])[0]
     try:
         text = line.decode("utf-8-sig")
     except UnicodeDecodeError as err:
@@ -96,7 +96,10 @@ def _read_header(path: Path) -> list[str]:
             f"{path}: header is not UTF-8 (byte {line[err.start]:#04x} at offset {err.start}); "
             f"{_ENCODING_HINT}"
         ) from None
-    header = next(csv.reader([text.rstrip("\r")]), [])
+    try:
+        header = next(csv.reader([text]), [])
+    except csv.Error as err:
+        raise LogError(f"{path}: header row is not valid CSV ({err})") from None
     if len(header) == 1 and ";" in header[0]:
         raise LogError(
             f"{path}: the header looks ';'-separated ({header[0][:60]!r}); expected "

@@ -292,7 +292,8 @@ def _check_steps(path: Path, t: np.ndarray, t_prev: float | None, row0: int) -> 
         what = "duplicate" if steps[i] == 0 else "non-monotonic (time goes back)"
         raise LogError(
             f"{path}: column 't' has a {what} timestamp at row {row0 + i} "
-            f"(t={t[i]!r} after {t[i - 1] if i else t_prev!r}); expected increasing by {DT} s"
+            f"(t={float(t[i])!r} after {float(t[i - 1] if i else t_prev)!r}); expected "
+            f"increasing by {DT} s"
         )
     return steps
 
