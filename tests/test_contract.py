@@ -384,3 +384,48 @@ def test_messages_print_plain_numbers(tmp_path, log_df):
     with pytest.raises(LogError, match="duplicate timestamp at row 7") as err:
         read_log(tmp_path / "d.parquet")
     assert "np.float64" not in str(err.value) and f"t={float(t[7])!r}" in str(err.value)
+
+
+def _catalogue_toml(tmp_path, kind, old, new):
+    from dreamfill.field.machines import MACHINES
+    from dreamfill.field.materials import MATERIALS
+
+    entry = next(iter((MACHINES if kind == "machine" else MATERIALS).values()))
+    text = entry.to_toml()
+    assert old in text
+    path = tmp_path / f"{kind}.toml"
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+@pytest.mark.parametrize(
+    "kind, old, new, match",
+    [
+        (
+            "machine",
+            "lift_arm = [[0.0, 0.9]",
+            "lift_arm = [[0.0, nan]",
+            r"'lift_arm\[0\]\[1\]' is nan",
+        ),
+        ("machine", "tilt_arm = [[-60.0", "tilt_arm = [[-inf", r"'tilt_arm\[0\]\[0\]' is -inf"),
+        ("machine", "lag = ", "lagg = ", "did you mean 'lag'"),
+        ("material", "density = ", "densty = ", "did you mean 'density'"),
+    ],
+)
+def test_catalogue_toml_finite_values_and_closest_keys(tmp_path, kind, old, new, match):
+    from dreamfill.field.machines import Machine
+    from dreamfill.field.materials import Material
+
+    path = _catalogue_toml(tmp_path, kind, old, new)
+    with pytest.raises(ConfigError, match=match):
+        (Machine if kind == "machine" else Material).from_toml(path)
+
+
+def test_the_dreams_priming_data_passes_the_contract(fills):
+    from dreamfill.dream.priming import load_fills
+
+    with pytest.raises(LogError, match="separate runs of rows"):
+        load_fills(pl.concat([fills, fills]))
+    with pytest.raises(LogError, match="kN expected, were these N"):
+        load_fills(fills.with_columns(pl.col("f_lift") * 1000))
+    assert load_fills(fills)[0].height == fills.height

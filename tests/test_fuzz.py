@@ -36,12 +36,12 @@ from dreamfill.signals import DT, accepted_range
 from dreamfill.worldmodel.presets import load_preset, preset_toml
 
 FAST = settings(
-    max_examples=25,
+    max_examples=40,
     deadline=None,
     derandomize=True,  # the same examples every run: `make test` is reproducible
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
-SLOW = settings(FAST, max_examples=400, derandomize=False)
+SLOW = settings(FAST, max_examples=2000, derandomize=False)
 
 LOG = synth_log(n_cycles=1, retry_every=0)[0].head(300)
 FILLS = synthetic_fills(3, seed=7)

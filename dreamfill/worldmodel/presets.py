@@ -56,7 +56,7 @@ def load_preset(preset: str | Path) -> tuple[ModelConfig, TrainConfig]:
             f"{path}: unknown top-level key(s) {sorted(unknown)}; expected 'base', [model], [train]"
         )
     base = doc.get("base", "paper")
-    if base not in MODEL_PRESETS:
+    if not isinstance(base, str) or base not in MODEL_PRESETS:
         raise ConfigError(f"{path}: base = {base!r}; expected one of {list(MODEL_PRESETS)}")
     model = _override(MODEL_PRESETS[base], doc.get("model", {}), path, "model")
     train = _override(TRAIN_PRESETS[base], doc.get("train", {}), path, "train")
