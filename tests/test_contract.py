@@ -429,3 +429,27 @@ def test_the_dreams_priming_data_passes_the_contract(fills):
     with pytest.raises(LogError, match="kN expected, were these N"):
         load_fills(fills.with_columns(pl.col("f_lift") * 1000))
     assert load_fills(fills)[0].height == fills.height
+
+
+def test_a_parquet_page_that_makes_polars_panic_is_a_log_error(tmp_path):
+    import io
+
+    import pyarrow.parquet as pq
+
+    from dreamfill.logs.log import log_metadata
+
+    log = synth_log(n_cycles=1, retry_every=0)[0].head(300)
+    buf = io.BytesIO()
+    pq.write_table(log.to_arrow().replace_schema_metadata(log_metadata()), buf)
+    data = bytearray(buf.getvalue())
+    data[4613] = 127  # found by test_fuzz: polars panics (a BaseException) on this page
+    (tmp_path / "p.parquet").write_bytes(bytes(data))
+    try:
+        pl.read_parquet(tmp_path / "p.parquet")
+        pytest.skip("this polars/pyarrow lays the file out differently: no panic to test")
+    except pl.exceptions.PanicException:
+        pass
+    except Exception:
+        pytest.skip("this polars/pyarrow lays the file out differently: no panic to test")
+    with pytest.raises(LogError, match="unreadable|not a readable"):
+        read_log(tmp_path / "p.parquet")

@@ -217,7 +217,7 @@ def _row_ops(frame: pl.DataFrame, ops) -> pl.DataFrame:
         elif kind == "cast":
             name = frame.columns[pos % len(frame.columns)]
             frame = frame.with_columns(pl.col(name).cast(pl.String))
-        else:
+        elif kind == "t" and frame["t"].dtype.is_float():
             t = frame["t"].to_numpy().copy()
             t[i] += k * DT / 2
             frame = frame.with_columns(t=pl.Series(t))

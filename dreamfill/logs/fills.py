@@ -12,6 +12,7 @@ import polars as pl
 
 from dreamfill.errors import LogError
 from dreamfill.logs.contract import check_fill_identity, check_plausible_fills, check_ranges
+from dreamfill.logs.log import READ_ERRORS
 from dreamfill.signals import ACTIONS, OBSERVATIONS
 
 PER_SAMPLE: dict[str, pl.DataType] = {
@@ -82,7 +83,7 @@ def read_fills(path: str | Path) -> pl.DataFrame:
         raise LogError(f"{path}: no such fills file")
     try:
         df = pl.read_parquet(path)
-    except Exception as err:  # polars raises several error types for broken files
+    except READ_ERRORS as err:  # polars raises several error types (and panics) on broken files
         raise LogError(f"{path}: not a readable Parquet file ({err})") from err
     return validate_fills(df, path)
 

@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from dreamfill.errors import ConfigError, LogError, check_keys, number, read_toml
 from dreamfill.logs.fills import FILLS_SCHEMA, PER_SAMPLE, validate_fills
-from dreamfill.logs.log import GapReport, iter_log
+from dreamfill.logs.log import READ_ERRORS, GapReport, iter_log
 from dreamfill.signals import DT, F_LIFT_PENETRATION, THETA_TILT_EXIT
 
 UNKNOWN = "unknown"
@@ -233,7 +233,7 @@ def read_pile_records(path: str | Path) -> pl.DataFrame:
         raise LogError(f"{path}: no such pile-records file")
     try:
         df = pl.read_csv(path) if path.suffix == ".csv" else pl.read_parquet(path)
-    except Exception as err:  # polars raises several error types for broken files
+    except READ_ERRORS as err:  # polars raises several error types (and panics) on broken files
         raise LogError(f"{path}: unreadable pile records ({err})") from err
     missing = [c for c in PILE_RECORD_COLUMNS if c not in df.columns]
     if missing:

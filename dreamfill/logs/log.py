@@ -54,6 +54,10 @@ LOG_UNITS: dict[str, str] = {
 }
 """Unit of every numeric column, stored in the file's metadata and checked on reading."""
 
+READ_ERRORS = (Exception, pl.exceptions.PanicException)
+"""What reading a broken Parquet file can raise: polars and pyarrow raise several error types,
+and polars panics (a BaseException) on some corrupt pages."""
+
 _META_FORMAT = b"dreamfill.format"
 _META_DT = b"dreamfill.dt"
 _META_UNITS = b"dreamfill.units"
@@ -379,7 +383,7 @@ def iter_log(path: str | Path, report: GapReport | None = None) -> Iterator[LogC
         try:
             # Polars decodes a row group faster than pyarrow; slicing reads only this group.
             df = lazy.slice(checker.rows, n).collect()
-        except (pl.exceptions.PolarsError, OSError) as err:
+        except READ_ERRORS as err:
             raise LogError(
                 f"{path}: row group {g} (from row {checker.rows}) is unreadable ({err})"
             ) from err

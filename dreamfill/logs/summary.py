@@ -8,6 +8,7 @@ import polars as pl
 
 from dreamfill.errors import LogError
 from dreamfill.logs.fills import FILLS_SCHEMA, PER_FILL, validate_fills
+from dreamfill.logs.log import READ_ERRORS
 from dreamfill.signals import FILTER_MAX_TIME, FILTER_MIN_MASS
 
 QUANTILES = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
@@ -21,7 +22,7 @@ def per_fill(path: str | Path) -> pl.DataFrame:
     columns = ["fill_id", "t", *PER_FILL]
     try:
         names = pl.scan_parquet(path).collect_schema().names()
-    except Exception as err:  # polars raises several error types for broken files
+    except READ_ERRORS as err:  # polars raises several error types (and panics) on broken files
         raise LogError(f"{path}: not a readable Parquet file ({err})") from err
     missing = [c for c in FILLS_SCHEMA if c not in names]
     if missing:
@@ -30,7 +31,7 @@ def per_fill(path: str | Path) -> pl.DataFrame:
         )
     try:
         df = pl.read_parquet(path, columns=columns)
-    except Exception as err:
+    except READ_ERRORS as err:
         raise LogError(f"{path}: not a readable Parquet file ({err})") from err
     # The input contract on what the summary reads: types, nulls, mass range, fill identity.
     df = validate_fills(df, path, columns=columns)
