@@ -18,7 +18,7 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from test_label import synth_log  # tests/ is on sys.path under pytest
 from test_worldmodel_data import synthetic_fills
@@ -161,6 +161,7 @@ test_csv_fuzz, test_csv_fuzz_slow = both(
 )(_csv_property)
 
 
+@example(edits=[("set", 60021, 128)], cells=[])  # pyarrow: UnicodeDecodeError in the footer
 def _parquet_property(edits, cells):
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "log.parquet"
@@ -372,6 +373,7 @@ SCHEMAS = {
 }
 
 
+@example(schema="preset", edits=[("set", 0, 0, [])], raw_edits=[])  # base = []: TypeError once
 def _toml_property(schema, edits, raw_edits):
     make, load = SCHEMAS[schema]
     seed = make()

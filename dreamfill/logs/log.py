@@ -207,7 +207,7 @@ def _open(path: Path) -> pq.ParquetFile:
         raise LogError(f"{path}: empty file (0 bytes); expected a Parquet log")
     try:
         return pq.ParquetFile(path)
-    except (pa.ArrowException, OSError) as err:
+    except READ_ERRORS as err:
         raise LogError(
             f"{path}: not a readable Parquet file, truncated or corrupt ({err}); "
             "expected a log written by dreamfill (import-csv / import-rosbag)"
