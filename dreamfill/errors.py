@@ -70,7 +70,9 @@ def number(
     import math
 
     bracket = "(" if low_open else "["
-    allowed = f"a finite number in {bracket}{low:g}, {high:g}]{' ' + unit if unit else ''}"
+    allowed = "a finite number"
+    if math.isfinite(low) or math.isfinite(high):
+        allowed += f" in {bracket}{low:g}, {high:g}]{' ' + unit if unit else ''}"
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(f"{path}: {name} is {value!r}; expected {allowed}")
     value = float(value)

@@ -208,5 +208,5 @@ def test_label_config_from_toml(tmp_path):
     with pytest.raises(ConfigError, match=r"unknown key 'quiet' \(did you mean 'quiet_time'\?\)"):
         LabelConfig.from_toml(tmp_path / "c.toml")
     (tmp_path / "c.toml").write_text('min_mass = "lots"\n')
-    with pytest.raises(ConfigError, match=r"\['min_mass'\] must be numbers"):
+    with pytest.raises(ConfigError, match=r"field 'min_mass' is 'lots'; expected a finite number$"):
         LabelConfig.from_toml(tmp_path / "c.toml")
