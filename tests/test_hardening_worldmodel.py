@@ -9,6 +9,7 @@ import pytest
 import torch
 from test_contract import cli
 from test_worldmodel_data import synthetic_fills
+from test_worldmodel_train import _one_thread  # noqa: F401 (autouse: one torch thread)
 
 import dreamfill.worldmodel.train as train_module
 from dreamfill.errors import CheckpointError, ConfigError
@@ -19,14 +20,6 @@ from dreamfill.worldmodel.train import TrainConfig, resolve_device, train
 
 TINY = ModelConfig(hidden_size=8, n_mixtures=2)
 CFG = TrainConfig(batch_size=8, lr=3e-3, max_epochs=2, patience=5, test_fraction=0.1, seed=4)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
