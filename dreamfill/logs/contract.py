@@ -229,28 +229,30 @@ def check_fill_identity(df: pl.DataFrame, source: str | Path) -> None:
                 f"then {_g(t[i + 1])} s); expected t strictly increasing by {DT * 1000:.0f} ms "
                 f"within a filling (drop-outs up to {int(MAX_STEP_SAMPLES - 1.25)} samples)"
             )
-    same = pl.Series(np.r_[False, ids[1:] == ids[:-1]])
     per_fill = [c for c in ("mass", "duration", "machine", "operator", "site", "material",
                             "pile") if c in df.columns]  # fmt: skip
     if per_fill:
-        changed = df.select(
-            *[(pl.col(c) != pl.col(c).shift(1)).fill_null(True).alias(c) for c in per_fill]
-        ).with_columns(pl.all() & same)
-        any_changed = changed.select(pl.all().any()).row(0, named=True)
-        for c in per_fill:
-            if any_changed[c]:
-                i = int(changed[c].arg_max())
-                raise LogError(
-                    f"{source}: column {c!r} changes within filling {int(ids[i])} at row {i} "
-                    f"({df[c][i - 1]!r} then {df[c][i]!r}); a per-fill column repeats one "
-                    "value on every row of its filling"
-                )
+        # One pass: the runs of (fill_id, per-fill columns) are the fillings' runs unless a
+        # per-fill column changes inside a filling; the slow search below only on failure.
+        runs = df.select(pl.struct(["fill_id", *per_fill]).rle_id().max()).item()
+        if runs + 1 != len(starts):
+            same = np.r_[False, ids[1:] == ids[:-1]]
+            for c in per_fill:
+                changed = (df.get_column(c) != df.get_column(c).shift(1)).fill_null(True)
+                changed = changed.to_numpy() & same
+                if changed.any():
+                    i = int(np.flatnonzero(changed)[0])
+                    raise LogError(
+                        f"{source}: column {c!r} changes within filling {int(ids[i])} at row "
+                        f"{i} ({df[c][i - 1]!r} then {df[c][i]!r}); a per-fill column repeats "
+                        "one value on every row of its filling"
+                    )
     for c in ("machine", "operator", "site", "material", "pile"):
         if c in df.columns:
-            col = df.get_column(c)
-            empty = col.is_null() | (col.str.strip_chars() == "")
-            if empty.any():
-                i = int(empty.arg_max())
+            first = df.get_column(c).gather(starts)  # constant within each filling (above)
+            blank = first.is_null() | (first.str.strip_chars() == "")
+            if blank.any():
+                i = int(starts[int(blank.arg_max())])
                 raise LogError(
                     f"{source}: column {c!r} is empty at row {i}; expected an identifier "
                     "(use 'unknown' where it is not known)"
@@ -275,7 +277,8 @@ def check_plausible_fills(df: pl.DataFrame, source: str | Path) -> None:
     if df.height == 0:
         return
     if "mass" in df.columns and "m" not in extra:
-        median = float(df.group_by("fill_id").agg(pl.col("mass").first())["mass"].median())
+        starts = fill_runs(df.get_column("fill_id").to_numpy())[:-1]
+        median = float(np.median(df.get_column("mass").to_numpy()[starts]))
         if median < MIN_PLAUSIBLE_MEDIAN_MASS:
             raise LogError(
                 f"{source}: column 'mass' has a median of {_g(median)} kg per filling: kg "
