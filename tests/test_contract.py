@@ -453,3 +453,11 @@ def test_a_parquet_page_that_makes_polars_panic_is_a_log_error(tmp_path):
         pytest.skip("this polars/pyarrow lays the file out differently: no panic to test")
     with pytest.raises(LogError, match="unreadable|not a readable"):
         read_log(tmp_path / "p.parquet")
+
+
+def test_a_failed_label_leaves_no_empty_folder(tmp_path, log_df, capsys, monkeypatch):
+    write_log(log_df.head(40), tmp_path / "logs" / "a.parquet")  # too short for a filling
+    out = tmp_path / "new" / "deeper" / "fills.parquet"
+    code, _, err = cli(capsys, monkeypatch, "label", tmp_path / "logs", "--out", out)
+    assert code == 2 and "no bucket fillings found" in err
+    assert not (tmp_path / "new").exists()
