@@ -25,6 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dreamfill.errors import LogError, UserError
+from dreamfill.logs.contract import check_ranges
 from dreamfill.signals import ACTIONS, DT, OBSERVATIONS, UNITS
 
 FORMAT = "dreamfill-log/1"
@@ -52,6 +53,10 @@ LOG_UNITS: dict[str, str] = {
     "m_scale": "kg",
 }
 """Unit of every numeric column, stored in the file's metadata and checked on reading."""
+
+READ_ERRORS = (Exception, pl.exceptions.PanicException)
+"""What reading a broken Parquet file can raise: polars and pyarrow raise several error types,
+and polars panics (a BaseException) on some corrupt pages."""
 
 _META_FORMAT = b"dreamfill.format"
 _META_DT = b"dreamfill.dt"
@@ -202,7 +207,7 @@ def _open(path: Path) -> pq.ParquetFile:
         raise LogError(f"{path}: empty file (0 bytes); expected a Parquet log")
     try:
         return pq.ParquetFile(path)
-    except (pa.ArrowException, OSError) as err:
+    except READ_ERRORS as err:
         raise LogError(
             f"{path}: not a readable Parquet file, truncated or corrupt ({err}); "
             "expected a log written by dreamfill (import-csv / import-rosbag)"
@@ -261,7 +266,8 @@ def _check_schema(path: Path, schema: pa.Schema) -> None:
 
 
 def validate_rows(df: pl.DataFrame, source: str | Path, row0: int = 0) -> None:
-    """Per-row checks: no nulls, no NaN/inf. Rows are numbered from `row0`."""
+    """Per-row checks: no nulls, no NaN/inf, every signal in its range (`logs.contract`; the
+    weighing only where valid). Rows are numbered from `row0`."""
     floats = [c for c, d in LOG_SCHEMA.items() if d in (pl.Float32(), pl.Float64())]
     # One pass over the chunk; the slower search for the bad row only runs on failure.
     ok = df.select(
@@ -276,6 +282,7 @@ def validate_rows(df: pl.DataFrame, source: str | Path, row0: int = 0) -> None:
         if not ok[f"finite:{name}"]:
             row = row0 + int((~df.get_column(name).is_finite()).arg_max())
             raise LogError(f"{source}: column {name!r} has a NaN or inf value at row {row}")
+    check_ranges(df, source, row0, only_where={"m_scale": "m_scale_valid"})
 
 
 def _check_steps(path: Path, t: np.ndarray, t_prev: float | None, row0: int) -> np.ndarray:
@@ -289,7 +296,8 @@ def _check_steps(path: Path, t: np.ndarray, t_prev: float | None, row0: int) -> 
         what = "duplicate" if steps[i] == 0 else "non-monotonic (time goes back)"
         raise LogError(
             f"{path}: column 't' has a {what} timestamp at row {row0 + i} "
-            f"(t={t[i]!r} after {t[i - 1] if i else t_prev!r}); expected increasing by {DT} s"
+            f"(t={float(t[i])!r} after {float(t[i - 1] if i else t_prev)!r}); expected "
+            f"increasing by {DT} s"
         )
     return steps
 
@@ -375,7 +383,7 @@ def iter_log(path: str | Path, report: GapReport | None = None) -> Iterator[LogC
         try:
             # Polars decodes a row group faster than pyarrow; slicing reads only this group.
             df = lazy.slice(checker.rows, n).collect()
-        except (pl.exceptions.PolarsError, OSError) as err:
+        except READ_ERRORS as err:
             raise LogError(
                 f"{path}: row group {g} (from row {checker.rows}) is unreadable ({err})"
             ) from err
