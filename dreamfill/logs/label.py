@@ -27,6 +27,7 @@ import numpy as np
 import polars as pl
 from tqdm import tqdm
 
+from dreamfill.cycle import loading_spans, penetrates
 from dreamfill.errors import ConfigError, LogError, read_toml
 from dreamfill.logs.fills import FILLS_SCHEMA, PER_SAMPLE, validate_fills
 from dreamfill.logs.log import GapReport, iter_log
@@ -111,13 +112,21 @@ def find_fillings(
     """Filling boundaries in one gap-free series: (start, end, too_long) sample indices.
 
     `start` is the first sample above the penetration force, `end` the first sample at or past
-    the exit tilt angle (inclusive). `too_long` holds the starts of candidates dropped for
-    their length.
+    the exit tilt angle (inclusive): the penetration and exit tests of `dreamfill.cycle`
+    (`loading_spans`), with the log-specific checks of `config` on top (quiet spell, pose,
+    approach speed, length). `too_long` holds the starts of candidates dropped for their
+    length.
     """
     n = len(f_lift)
     idx = np.arange(n)
-    above = f_lift > config.f_lift_penetration
-    rising = np.flatnonzero(above[1:] & ~above[:-1]) + 1
+    # The cycle's own tests (dreamfill.cycle): penetration crossings and the exit after each.
+    rising, exits = loading_spans(
+        f_lift,
+        theta_tilt,
+        f_lift_penetration=config.f_lift_penetration,
+        theta_tilt_exit=config.theta_tilt_exit,
+    )
+    above = penetrates(f_lift, config.f_lift_penetration)
     # Last sample above the threshold before each crossing: quiet spell = distance to it.
     last_above = np.maximum.accumulate(np.where(above, idx, -(10**9)))
     quiet = rising - 1 - last_above[rising - 1] >= config.samples(config.quiet_time)
@@ -127,12 +136,9 @@ def find_fillings(
     # Peak wheel speed before each crossing: a [candidates, window] gather (few candidates).
     window = np.arange(1, config.samples(config.approach_time) + 1)
     v_peak = v[np.maximum(rising[:, None] - window, 0)].max(axis=1, initial=-np.inf)
-    starts = rising[quiet & pose & (v_peak >= config.v_approach)]
-    at_exit = theta_tilt >= config.theta_tilt_exit
-    exits = np.flatnonzero(at_exit[1:] & ~at_exit[:-1]) + 1
-    k = np.searchsorted(exits, starts, side="right")
-    has_exit = k < len(exits)
-    starts, ends = starts[has_exit], exits[k[has_exit]]
+    keep = quiet & pose & (v_peak >= config.v_approach)
+    has_exit = keep & (exits < n)
+    starts, ends = rising[has_exit], exits[has_exit]
     # A start counts only if it is the last one before its exit (retries after backing out).
     next_start = np.append(starts[1:], n)
     last = next_start > ends

@@ -9,18 +9,14 @@ A checkpoint is a directory:
                          fingerprint, sha256 of every other file, anything in `extra`
     training_state.pt    optional: optimiser, RNG and loop state for `--resume`
 
-It is written to a temporary sibling directory and renamed into place, so a kill at any moment
-leaves either the old checkpoint or the new one, never a mix.
+It is a saved model of kind `world_model` in the one format of `dreamfill.savedmodel`: written
+to a temporary sibling directory and renamed into place, so a kill at any moment leaves either
+the old checkpoint or the new one, never a mix.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -28,25 +24,26 @@ import polars as pl
 import pyarrow.parquet as pq
 import torch
 
-import dreamfill
+from dreamfill import savedmodel
 from dreamfill.dataset import Normalizer
 from dreamfill.errors import CheckpointError, LogError
 from dreamfill.logs.fills import read_fills
-from dreamfill.signals import DT, SIGNALS
+from dreamfill.savedmodel import (  # noqa: F401  (re-exported: part of this module's API)
+    BEST,
+    CONFIG,
+    FORMAT_VERSION,
+    LAST,
+    META,
+    remove_stale_temporaries,
+    signals_fingerprint,
+)
 from dreamfill.worldmodel.model import ModelConfig, WorldModel
 
-FORMAT_VERSION = 1
-"""Bumped whenever the layout or the meaning of a checkpoint's files changes."""
-
+KIND = "world_model"
+"""The `kind` of a world-model checkpoint in the saved-model format (`dreamfill.savedmodel`)."""
 WEIGHTS = "weights.pt"
-CONFIG = "config.json"
 NORMALIZER = "normalizer.json"
-META = "meta.json"
 TRAINING_STATE = "training_state.pt"
-BEST = "best"
-"""In a training run directory: the checkpoint with the lowest held-out NLL."""
-LAST = "last"
-"""In a training run directory: the latest checkpoint, with the state to resume from."""
 
 
 class Checkpoint(NamedTuple):
@@ -66,33 +63,6 @@ class Checkpoint(NamedTuple):
     """Where it was loaded from."""
 
 
-def signals_fingerprint() -> list[dict]:
-    """Names, units and ranges of every signal, in order: what a model's numbers mean."""
-    return [
-        {"name": s.name, "unit": s.unit, "low": s.low, "high": s.high} for s in SIGNALS.values()
-    ]
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _as_dict(config: Any) -> dict:
-    if dataclasses.is_dataclass(config) and not isinstance(config, type):
-        return dataclasses.asdict(config)
-    if isinstance(config, dict):
-        return dict(config)
-    raise TypeError(f"train_config must be a dataclass or dict, got {type(config).__name__}")
-
-
-def _write_json(path: Path, obj: Any) -> None:
-    path.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-
-
 def save_checkpoint(
     directory: str | Path,
     model: WorldModel,
@@ -110,72 +80,20 @@ def save_checkpoint(
     training_state.pt. An existing checkpoint is replaced only with `overwrite=True`.
     """
     directory = Path(directory)
-    if directory.exists() and not overwrite:
-        raise CheckpointError(
-            f"{directory}: already exists; choose another directory or allow overwriting"
-        )
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.tmp-", dir=directory.parent))
-    try:
+    with savedmodel.atomic_directory(directory, overwrite, what="checkpoint") as tmp:
         state = {k: v.detach().to("cpu").clone() for k, v in model.state_dict().items()}
         torch.save(state, tmp / WEIGHTS)
-        _write_json(
-            tmp / CONFIG, {"model": _as_dict(model.config), "train": _as_dict(train_config)}
+        savedmodel.write_json(
+            tmp / CONFIG,
+            {"model": savedmodel.as_dict(model.config), "train": savedmodel.as_dict(train_config)},
         )
-        _write_json(tmp / NORMALIZER, normalizer.to_dict())
+        savedmodel.write_json(tmp / NORMALIZER, normalizer.to_dict())
         files = [WEIGHTS, CONFIG, NORMALIZER]
         if training_state is not None:
             torch.save(training_state, tmp / TRAINING_STATE)
             files.append(TRAINING_STATE)
-        meta = {
-            "format_version": FORMAT_VERSION,
-            "dreamfill_version": dreamfill.__version__,
-            "torch_version": torch.__version__,
-            "signals": signals_fingerprint(),
-            "dt": DT,
-            "sha256": {name: _sha256(tmp / name) for name in files},
-            **(extra or {}),
-        }
-        _write_json(tmp / META, meta)
-        for name in [*files, META]:
-            with open(tmp / name, "rb") as f:
-                os.fsync(f.fileno())
-        _swap_into_place(tmp, directory)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        savedmodel.write_meta(tmp, KIND, files, extra)
     return directory
-
-
-def _swap_into_place(tmp: Path, directory: Path) -> None:
-    """Rename tmp to directory; an old one is moved aside first and removed after.
-
-    If a kill lands between the two renames, the old checkpoint survives as `.NAME.old`;
-    `load_checkpoint` falls back to it.
-    """
-    old = directory.with_name(f".{directory.name}.old")
-    if directory.exists():
-        if old.exists():  # stale: directory is the valid copy
-            shutil.rmtree(old)
-        directory.rename(old)
-    tmp.rename(directory)  # if directory was missing, old may be the only copy until here
-    shutil.rmtree(old, ignore_errors=True)
-
-
-def remove_stale_temporaries(directory: str | Path) -> None:
-    """Delete the temporary directories that killed saves into `directory` left behind."""
-    directory = Path(directory)
-    for tmp in directory.parent.glob(f".{directory.name}.tmp-*"):
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _read_json(path: Path) -> Any:
-    if not path.is_file():
-        raise CheckpointError(f"{path}: missing from the checkpoint (incomplete or not one)")
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CheckpointError(f"{path}: corrupt, not valid JSON ({err})") from err
 
 
 def resolve_checkpoint(directory: str | Path) -> Path:
@@ -184,65 +102,12 @@ def resolve_checkpoint(directory: str | Path) -> Path:
     `directory` itself; for a training run directory (as `train-wm --out` writes) its `best`
     checkpoint; after a kill between the two renames of a save, the `.old` copy.
     """
-    directory = Path(directory)
-    for candidate in (directory, directory / BEST):
-        if (candidate / META).is_file():
-            return candidate
-        old = candidate.with_name(f".{candidate.name}.old")
-        if not candidate.exists() and (old / META).is_file():
-            return old
-    if directory.is_dir():
-        raise CheckpointError(
-            f"{directory}: not a checkpoint ({META} missing) nor a training run directory "
-            f"({BEST}/{META} missing)"
-        )
-    raise CheckpointError(f"{directory}: no such checkpoint directory")
+    return savedmodel.resolve(directory, what="checkpoint")
 
 
 def read_meta(directory: str | Path) -> dict:
     """Check a checkpoint's meta.json (format version, signals, file hashes) and return it."""
-    directory = resolve_checkpoint(directory)
-    meta_path = directory / META
-    meta = _read_json(meta_path)
-    if not isinstance(meta, dict):
-        raise CheckpointError(f"{meta_path}: corrupt, expected a JSON object")
-    version = meta.get("format_version")
-    if version != FORMAT_VERSION:
-        raise CheckpointError(
-            f"{meta_path}: checkpoint format version {version!r} (dreamfill "
-            f"{meta.get('dreamfill_version', '?')}), this dreamfill ({dreamfill.__version__}) "
-            f"reads version {FORMAT_VERSION}; retrain the model or use the dreamfill that wrote it"
-        )
-    ours, theirs = signals_fingerprint(), meta.get("signals")
-    if theirs != ours:
-        raise CheckpointError(
-            f"{meta_path}: trained on other signals than this dreamfill's: "
-            f"{_signals_diff(theirs, ours)}"
-        )
-    if meta.get("dt") != DT:
-        raise CheckpointError(
-            f"{meta_path}: trained at sample time dt={meta.get('dt')!r} s, expected {DT} s"
-        )
-    for name, digest in (meta.get("sha256") or {}).items():
-        path = directory / name
-        if not path.is_file():
-            raise CheckpointError(f"{path}: missing from the checkpoint")
-        if _sha256(path) != digest:
-            raise CheckpointError(f"{path}: corrupt, its sha256 differs from meta.json's")
-    return meta
-
-
-def _signals_diff(theirs: Any, ours: list[dict]) -> str:
-    if not isinstance(theirs, list):
-        return f"meta.json has no signal list (got {theirs!r})"
-    names_t = [s.get("name") for s in theirs if isinstance(s, dict)]
-    names_o = [s["name"] for s in ours]
-    if names_t != names_o:
-        return f"signals {names_t}, expected {names_o}"
-    for a, b in zip(theirs, ours, strict=True):
-        if a != b:
-            return f"signal {b['name']!r} is {a}, expected {b}"
-    return "unknown difference"
+    return savedmodel.read_meta(directory, KIND, what="checkpoint")
 
 
 def load_checkpoint(directory: str | Path, map_location: str | torch.device = "cpu") -> Checkpoint:
@@ -250,7 +115,7 @@ def load_checkpoint(directory: str | Path, map_location: str | torch.device = "c
     directory = resolve_checkpoint(directory)
     meta = read_meta(directory)
     cfg_path = directory / CONFIG
-    cfg = _read_json(cfg_path)
+    cfg = savedmodel.read_json(cfg_path, "the checkpoint")
     try:
         config = ModelConfig(**cfg["model"])
         train_config = dict(cfg.get("train", {}))
@@ -261,16 +126,11 @@ def load_checkpoint(directory: str | Path, map_location: str | torch.device = "c
         ) from err
     norm_path = directory / NORMALIZER
     try:
-        normalizer = Normalizer.from_dict(_read_json(norm_path))
+        normalizer = Normalizer.from_dict(savedmodel.read_json(norm_path, "the checkpoint"))
     except TypeError as err:
         raise CheckpointError(f"{norm_path}: not Normalizer statistics ({err})") from err
     weights_path = directory / WEIGHTS
-    try:
-        state = torch.load(weights_path, map_location=map_location, weights_only=True)
-    except FileNotFoundError as err:
-        raise CheckpointError(f"{weights_path}: missing from the checkpoint") from err
-    except Exception as err:  # torch raises several types for broken pickles/zips
-        raise CheckpointError(f"{weights_path}: corrupt, cannot be read ({err})") from err
+    state = savedmodel.load_tensors(directory, WEIGHTS, map_location, what="checkpoint")
     model = WorldModel(config).to(map_location)
     try:
         model.load_state_dict(state)
@@ -288,10 +148,7 @@ def load_training_state(directory: str | Path, map_location: str = "cpu") -> dic
     path = directory / TRAINING_STATE
     if not path.is_file():
         raise CheckpointError(f"{path}: missing; this checkpoint cannot be resumed")
-    try:
-        return torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # torch raises several types for broken pickles/zips
-        raise CheckpointError(f"{path}: corrupt, cannot be read ({err})") from err
+    return savedmodel.load_tensors(directory, TRAINING_STATE, map_location, what="checkpoint")
 
 
 def check_data_signals(checkpoint: Checkpoint, data: str | Path) -> pl.DataFrame:
