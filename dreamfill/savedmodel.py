@@ -126,20 +126,24 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     return Path(path)
 
 
+def check_writable(directory: str | Path, overwrite: bool) -> None:
+    """CheckpointError if `directory` exists and may not be replaced (check before training)."""
+    directory = Path(directory)
+    if directory.exists() and not overwrite:
+        raise CheckpointError(
+            f"{directory}: already exists; choose another directory or allow overwriting"
+        )
+
+
 @contextlib.contextmanager
-def atomic_directory(
-    directory: str | Path, overwrite: bool = False, what: str = "saved model"
-) -> Iterator[Path]:
+def atomic_directory(directory: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """Write a directory atomically: yields a temporary sibling to fill, swapped in on success.
 
     An existing directory is replaced only with `overwrite=True` (CheckpointError otherwise,
     before anything is written). On any error the temporary directory is removed.
     """
     directory = Path(directory)
-    if directory.exists() and not overwrite:
-        raise CheckpointError(
-            f"{directory}: already exists; choose another directory or allow overwriting"
-        )
+    check_writable(directory, overwrite)
     directory.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.tmp-", dir=directory.parent))
     try:
@@ -201,15 +205,17 @@ def save_model(
     json_files: dict[str, Any] | None = None,
     extra: dict | None = None,
     *,
+    text_files: dict[str, str] | None = None,
     overwrite: bool = False,
 ) -> Path:
     """Write a saved model atomically.
 
     `config`: the config(s) for config.json (a dataclass or dict); `tensors`: file name →
     object for torch.save (dicts of tensors, numbers, lists); `json_files`: file name → JSON
-    data; `extra`: more provenance for meta.json (data fingerprint, the model it needs, …).
+    data; `text_files`: file name → text (curves as CSV, …); `extra`: more provenance for
+    meta.json (data fingerprint, the model it needs, …). Every file is hashed in meta.json.
     """
-    tensors, json_files = tensors or {}, json_files or {}
+    tensors, json_files, text_files = tensors or {}, json_files or {}, text_files or {}
     import torch
 
     with atomic_directory(directory, overwrite) as tmp:
@@ -220,6 +226,9 @@ def save_model(
             files.append(name)
         for name, obj in json_files.items():
             write_json(tmp / name, obj)
+            files.append(name)
+        for name, text in text_files.items():
+            (tmp / name).write_text(text)
             files.append(name)
         write_meta(tmp, kind, files, extra)
     return Path(directory)

@@ -80,7 +80,7 @@ def save_checkpoint(
     training_state.pt. An existing checkpoint is replaced only with `overwrite=True`.
     """
     directory = Path(directory)
-    with savedmodel.atomic_directory(directory, overwrite, what="checkpoint") as tmp:
+    with savedmodel.atomic_directory(directory, overwrite) as tmp:
         state = {k: v.detach().to("cpu").clone() for k, v in model.state_dict().items()}
         torch.save(state, tmp / WEIGHTS)
         savedmodel.write_json(
