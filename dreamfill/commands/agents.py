@@ -32,3 +32,42 @@ def register(app: typer.Typer) -> None:
             f"wrote {out}: held-out MSE {r.test_loss:.5f} (train {r.train_loss:.5f}, "
             f"before training {r.first_loss:.5f}), {r.epochs} epochs in {r.seconds:.1f} s"
         )
+
+    @app.command("train-agent")
+    def train_agent_cmd(
+        model: Annotated[Path, typer.Option(help="world-model checkpoint (or train-wm run) dir")],
+        data: Annotated[Path, typer.Option(help="fills Parquet to prime the dreams on")],
+        out: Annotated[Path, typer.Option(help="run directory (last/, best/, curves, figure)")],
+        episodes: Annotated[int, typer.Option(help="dream episodes to train for")] = 30_000,
+        n_envs: Annotated[int, typer.Option(help="dreams stepped together")] = 16,
+        n_steps: Annotated[
+            int, typer.Option(help="SB3 n_steps per dream (0: ceil(512 / n_envs))")
+        ] = 0,
+        eval_every: Annotated[int, typer.Option(help="episodes between evaluations")] = 1000,
+        eval_dreams: Annotated[int, typer.Option(help="dreams per evaluation")] = 32,
+        field_fillings: Annotated[
+            int, typer.Option(help="field fillings per evaluation (0: none)")
+        ] = 8,
+        kappa: Annotated[float, typer.Option(help="dream temperature (Table 1: 1.1)")] = 1.1,
+        seed: Annotated[int, typer.Option(help="seed")] = 0,
+        device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
+        resume: Annotated[bool, typer.Option(help="continue the run in --out from last/")] = False,
+    ) -> None:
+        """Train the wm_controller: PPO (Table 1) in the dream (BatchedDreamEnv)."""
+        from dreamfill.agents.wm import AgentConfig, train_agent
+
+        config = AgentConfig(episodes=episodes, n_envs=n_envs, n_steps=n_steps,
+                             eval_every=eval_every, eval_dreams=eval_dreams,
+                             field_fillings=field_fillings, kappa=kappa, seed=seed,
+                             device=device)  # fmt: skip
+        r = train_agent(model, data, out, config, resume=resume)
+        t = r.timing
+        last = r.evals[-1] if r.evals else {}
+        typer.echo(
+            f"wrote {out}: {r.episodes} episodes, {r.timesteps} agent steps in {r.seconds:.1f} s "
+            f"({t['episodes_per_s']:.1f} episodes/s while learning; dream {t['dream_s']:.1f} s, "
+            f"rollout {t['rollout_s']:.1f} s, gradient {t['gradient_s']:.1f} s, "
+            f"evaluation {t['eval_s']:.1f} s); last evaluation: dream reward "
+            f"{last.get('dream_reward', float('nan')):.3f}, field reward "
+            f"{last.get('field_reward', float('nan')):.3f}"
+        )

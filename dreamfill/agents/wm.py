@@ -1,0 +1,590 @@
+"""`wm_controller`: PPO trained in the dream (§4.3.2), run with the world model beside it (Fig. 6).
+
+**Training.** Stable-Baselines3 PPO with Table 1 (`dreamfill.table1`) on `BatchedDreamEnv`
+(N dreams as one SB3 VecEnv); actor and critic are separate networks of one hidden layer of 64
+tanh units on z = (x̂, h, c). Training counts episodes, not steps.
+
+*n_steps with N dreams.* SB3 collects n_steps from each of the N envs per rollout, so its
+buffer holds n_steps × N transitions. Table 1's n_steps = 512 is the buffer of one env; with
+N dreams each collects ceil(512 / N), so a rollout still holds about 512 transitions and every
+update sees the paper's amount of fresh data with the paper's epochs and minibatch size: the
+same updates per transition (hence per episode) as one dream, only collected N at a time.
+
+**Evaluation.** Every `eval_every` episodes a separate batch of dreams runs the policy without
+exploration noise (the mean action) for one episode each (mean reward, predicted mass, loading
+time), and the same policy runs on the field with the world model beside it on real
+observations (`WMController` through the runtime) on the training data's materials. Both go
+to `eval.csv` and the Fig. 13-style figure: the gap between them is what the agent exploits in
+the dream.
+
+**Run directory** (`--out DIR`)::
+
+    DIR/last/          wm_controller saved model + training_state.pt (resume point)
+    DIR/best/          the policy with the highest evaluation reward in the dream
+    DIR/curves.csv     one row per training episode (reward, loading time, predicted mass)
+    DIR/eval.csv       one row per evaluation (dream and field)
+    DIR/fig13.png      learning curves (reward and loading time per episode), dream vs field
+    DIR/timing.json    wall time, episodes/s and where the time went
+    DIR/tensorboard/   SB3's and these curves' TensorBoard logs
+
+A `wm_controller` model directory holds the actor (`actor.pt`), the whole SB3 policy
+(`policy.pt`), the entry program (`entry.json`, see `dreamfill.controller`) and a copy of
+the world model it needs (`world_model/`), whose weights' sha256 meta.json names and checks on
+load.
+
+**Running it** (`WMController`, a `dreamfill.controller.Controller`): its carry is the world
+model's (h, c), the last command and the loading tick. At every tick it encodes the real
+observation; at a decision tick (every ACTION_REPEAT = 15 ticks after the entry program) the
+actor maps z = (x, h, c) to a command; then the LSTM reads (x, the command sent, t) — the
+dream's own step, on real observations; its MDN is not used.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import shutil
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import polars as pl
+import torch
+from torch import nn
+
+from dreamfill import savedmodel
+from dreamfill.agents.fieldrun import run_fillings
+from dreamfill.controller import EntryProgram
+from dreamfill.cycle import reward
+from dreamfill.dataset import Normalizer, fingerprint
+from dreamfill.errors import CheckpointError, ConfigError
+from dreamfill.signals import ACTION_REPEAT, ACTIONS, DT, OBSERVATIONS, prime_length
+from dreamfill.table1 import TABLE1
+from dreamfill.worldmodel.checkpoint import load_checkpoint
+from dreamfill.worldmodel.model import WorldModel
+
+KIND = "wm_controller"
+ACTOR = "actor.pt"
+POLICY = "policy.pt"
+ENTRY = "entry.json"
+TRAINING_STATE = "training_state.pt"
+WORLD_MODEL = "world_model"
+HIDDEN = 64
+"""Units of the actor's and the critic's one hidden layer (§4.3.2)."""
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Training of the wm_controller (PPO values come from Table 1)."""
+
+    episodes: int = 30_000
+    """Dream episodes to train for (the paper: 30 000)."""
+    n_envs: int = 16
+    """Dreams stepped together (BatchedDreamEnv)."""
+    n_steps: int = 0
+    """SB3 n_steps per dream; 0: ceil(Table 1's n_steps / n_envs) (see the module docstring)."""
+    eval_every: int = 1000
+    """Episodes between evaluations (dream and field)."""
+    eval_dreams: int = 32
+    """Dreams of each evaluation, one episode each, without exploration noise."""
+    field_fillings: int = 8
+    """Field fillings of each evaluation (0: no field evaluation)."""
+    field_machine: str = "L576"
+    """Machine of the field evaluation."""
+    kappa: float = TABLE1.tau
+    """Dream temperature κ (Table 1's τ)."""
+    w1: float = TABLE1.w1
+    """Reward normaliser [kg] (Eq. 14)."""
+    time_limit: str = "truncate"
+    """The dream's 22.5 s rule: `truncate` (SB3 bootstraps) or `fail`."""
+    entry_ticks: int = 0
+    """Entry program length [samples]; 0: the dream's priming span of the median filling."""
+    seed: int = 0
+    """Seed of PPO, the dreams and the field evaluation."""
+    device: str = "cpu"
+    """Torch device of the dreams and the policy."""
+
+    def steps_per_env(self) -> int:
+        return self.n_steps or max(1, math.ceil(TABLE1.n_steps / self.n_envs))
+
+
+# --------------------------------------------------------------------------- the controller
+
+
+class WMCarry(NamedTuple):
+    """The wm_controller's state for n machines."""
+
+    h: torch.Tensor
+    """[n, H] LSTM hidden state."""
+    c: torch.Tensor
+    """[n, H] LSTM cell state."""
+    last: np.ndarray
+    """[n, 3] float32 command sent at the previous tick."""
+    tick: np.ndarray
+    """[n] int64 loading samples read."""
+
+
+def make_actor(obs_dim: int) -> nn.Sequential:
+    """The deterministic actor: Linear(z → 64) → tanh → Linear(64 → 3), the policy's mean."""
+    return nn.Sequential(nn.Linear(obs_dim, HIDDEN), nn.Tanh(), nn.Linear(HIDDEN, len(ACTIONS)))
+
+
+def actor_from_policy(policy: Any) -> nn.Sequential:
+    """The mean action of an SB3 ActorCriticPolicy (separate 64-tanh actor) as a plain net."""
+    lin = policy.mlp_extractor.policy_net[0]
+    actor = make_actor(lin.in_features)
+    with torch.no_grad():
+        actor[0].load_state_dict(lin.state_dict())
+        actor[2].load_state_dict(policy.action_net.state_dict())
+    return actor.eval()
+
+
+class WMController:
+    """The world model beside the policy (Fig. 6) as a `dreamfill.controller.Controller`."""
+
+    name = KIND
+    hold = ACTION_REPEAT
+
+    def __init__(
+        self,
+        world: WorldModel,
+        normalizer: Normalizer,
+        actor: nn.Module,
+        entry: EntryProgram | None,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        self.world = world.eval().to(device)
+        self.normalizer = normalizer
+        self.actor = actor.eval().to(device)
+        self.entry = entry
+        self.device = torch.device(device)
+        self.hidden = world.hidden_size
+        self._entry_cmd = torch.from_numpy(entry.commands).to(device) if entry is not None else None
+        self._low = torch.tensor([-1.0, -1.0, 0.0], device=device)
+        self._high = torch.tensor([1.0, 1.0, 1.0], device=device)
+
+    @property
+    def entry_ticks(self) -> int:
+        return self.entry.ticks if self.entry is not None else 0
+
+    def initial(self, n: int) -> WMCarry:
+        z = torch.zeros(n, self.hidden, device=self.device)
+        return WMCarry(z, z.clone(), np.zeros((n, 3), np.float32), np.zeros(n, np.int64))
+
+    @torch.no_grad()
+    def policy_input(self, carry: WMCarry, obs: torch.Tensor) -> torch.Tensor:
+        """z = (x, h, c) [n, 6 + 2H]: the dream's observation, from a real sample."""
+        return torch.cat([self.normalizer.encode_obs(obs), carry.h, carry.c], 1)
+
+    @torch.no_grad()
+    def act(self, carry: WMCarry, obs: np.ndarray) -> tuple[WMCarry, np.ndarray]:
+        o = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        k = torch.as_tensor(carry.tick, device=self.device)
+        a = torch.as_tensor(carry.last, device=self.device).clone()
+        n_entry = self.entry_ticks
+        decide = (k >= n_entry) & ((k - n_entry) % self.hold == 0)
+        if bool(decide.any()):
+            z = self.policy_input(carry, o)
+            pol = torch.clamp(self.actor(z[decide]), self._low, self._high)
+            a[decide] = pol
+        if self._entry_cmd is not None:
+            in_entry = k < n_entry
+            if bool(in_entry.any()):
+                a[in_entry] = self._entry_cmd[k[in_entry]]
+        inputs = self.normalizer.inputs(o, a, k.to(torch.float32) * DT)
+        _, (h, c) = self.world.lstm(inputs[:, None], (carry.h[None], carry.c[None]))
+        a_np = a.cpu().numpy().astype(np.float32)
+        return WMCarry(h[0], c[0], a_np, carry.tick + 1), a_np
+
+
+# --------------------------------------------------------------------------- save / load
+
+
+def _world_weights_sha(world_dir: Path) -> str:
+    return savedmodel.sha256(world_dir / "weights.pt")
+
+
+def save_wm_controller(
+    out: str | Path,
+    policy: Any,
+    world_dir: Path,
+    entry: EntryProgram,
+    config: AgentConfig,
+    extra: dict,
+    training_state: dict | None = None,
+    overwrite: bool = True,
+) -> Path:
+    """Write a wm_controller directory atomically (world model copied in)."""
+    world_dir = savedmodel.resolve(world_dir)
+    actor = actor_from_policy(policy)
+    with savedmodel.atomic_directory(out, overwrite) as tmp:
+        ppo = {**TABLE1.ppo_kwargs(), "n_steps": config.steps_per_env()}
+        savedmodel.write_json(
+            tmp / savedmodel.CONFIG,
+            {"agent": asdict(config), "ppo": ppo, "actor": {"obs_dim": actor[0].in_features,
+                                                              "hidden": HIDDEN}},
+        )  # fmt: skip
+        torch.save({k: v.detach().cpu() for k, v in actor.state_dict().items()}, tmp / ACTOR)
+        torch.save({k: v.detach().cpu() for k, v in policy.state_dict().items()}, tmp / POLICY)
+        savedmodel.write_json(tmp / ENTRY, entry.to_dict())
+        files = [savedmodel.CONFIG, ACTOR, POLICY, ENTRY]
+        if training_state is not None:
+            torch.save(training_state, tmp / TRAINING_STATE)
+            files.append(TRAINING_STATE)
+        shutil.copytree(world_dir, tmp / WORLD_MODEL, ignore=shutil.ignore_patterns("*.tmp*"))
+        (tmp / WORLD_MODEL / "training_state.pt").unlink(missing_ok=True)
+        world_files = sorted(
+            str(p.relative_to(tmp)) for p in (tmp / WORLD_MODEL).iterdir() if p.is_file()
+        )
+        wm_extra = {"world_model": {"source": str(world_dir),
+                                    "weights_sha256": _world_weights_sha(world_dir)}}  # fmt: skip
+        savedmodel.write_meta(tmp, KIND, files + world_files, {**extra, **wm_extra})
+    return Path(out)
+
+
+def load_wm_controller(directory: str | Path, device: str = "cpu") -> WMController:
+    """A saved wm_controller, its world model checked against the one it was trained with."""
+    directory = savedmodel.resolve(directory)
+    meta = savedmodel.read_meta(directory, KIND)
+    world_dir = directory / WORLD_MODEL
+    need = (meta.get("world_model") or {}).get("weights_sha256")
+    if need is None:
+        raise CheckpointError(
+            f"{directory / savedmodel.META}: field 'world_model' must name the world model's "
+            "weights_sha256"
+        )
+    if not (world_dir / "weights.pt").is_file() or _world_weights_sha(world_dir) != need:
+        raise CheckpointError(
+            f"{world_dir}: not the world model this controller was trained with (weights "
+            f"sha256 should be {need})"
+        )
+    ckpt = load_checkpoint(world_dir, map_location=device)
+    cfg_path = directory / savedmodel.CONFIG
+    cfg = savedmodel.read_json(cfg_path)
+    shape = savedmodel.config_field(cfg, "actor", cfg_path, '{"obs_dim": int, "hidden": 64}')
+    expected = len(OBSERVATIONS) + 2 * ckpt.model.hidden_size
+    if shape.get("obs_dim") != expected:
+        raise CheckpointError(
+            f"{cfg_path}: field 'actor.obs_dim' is {shape.get('obs_dim')!r}, expected {expected} "
+            f"(6 + 2 × the world model's {ckpt.model.hidden_size} units)"
+        )
+    actor = make_actor(expected)
+    try:
+        actor.load_state_dict(savedmodel.load_tensors(directory, ACTOR))
+    except (RuntimeError, TypeError, AttributeError) as err:
+        raise CheckpointError(f"{directory / ACTOR}: not the actor of {cfg_path} ({err})") from err
+    try:
+        entry = EntryProgram.from_dict(savedmodel.read_json(directory / ENTRY))
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(
+            f"{directory / ENTRY}: field 'commands' must be a list of [u_tilt, u_lift, "
+            f"u_throttle] rows ({err})"
+        ) from err
+    return WMController(ckpt.model, ckpt.normalizer, actor, entry, device)
+
+
+# --------------------------------------------------------------------------- training
+
+
+def default_entry(fills: pl.DataFrame, ticks: int = 0) -> EntryProgram:
+    """The entry program of a training set: the median operator commands over the dream's
+    priming span of the median filling (or `ticks` samples)."""
+    lengths = fills.group_by("fill_id").len()["len"].to_numpy()
+    n = ticks or prime_length(int(np.median(lengths)))
+    return EntryProgram.from_fills(fills, ticks=n)
+
+
+class _Timer:
+    """Wall time spent in the dream (env steps), in rollouts, and in gradient steps."""
+
+    def __init__(self) -> None:
+        self.dream = self.rollout = self.train = self.eval = 0.0
+        self._mark = time.perf_counter()
+
+
+def _rows_csv(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    return buf.getvalue()
+
+
+def _read_csv(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def evaluate_in_dream(model: Any, env: Any, n: int, seed: int) -> dict:
+    """One episode in each of n dreams with the mean action: reward, mass, loading time.
+
+    The dreams are reseeded each time, so every evaluation primes on the same fillings."""
+    env.seed(seed)
+    obs = env.reset()
+    done_once = np.zeros(n, dtype=bool)
+    rew, mass, t_load = np.zeros(n), np.zeros(n), np.zeros(n)
+    while not done_once.all():
+        action, _ = model.predict(obs, deterministic=True)
+        obs, r, dones, infos = env.step(action)
+        new = dones & ~done_once
+        for i in np.flatnonzero(new):
+            rew[i], mass[i], t_load[i] = r[i], infos[i]["predicted_mass"], infos[i]["loading_time"]
+        done_once |= dones
+    return {"reward": float(rew.mean()), "mass": float(mass.mean()),
+            "loading_time": float(t_load.mean())}  # fmt: skip
+
+
+def evaluate_in_field(controller: WMController, config: AgentConfig, materials: list[str],
+                      seed: int, w1: float) -> dict:  # fmt: skip
+    """`field_fillings` fillings on the training materials, the world model beside the policy."""
+    piles = [materials[i % len(materials)] for i in range(config.field_fillings)]
+    res = run_fillings(controller, config.field_machine, piles, seed)
+    r = reward(res.mass, res.success, w1)
+    return {"reward": float(r.mean()), "mass": float(res.mass.mean()),
+            "loading_time": float(res.loading_time.mean()),
+            "success": float(res.success.mean())}  # fmt: skip
+
+
+def plot_fig13(curves: list[dict], evals: list[dict], path: Path) -> None:
+    """Reward and loading time per episode: training (rolling mean), dream and field evals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    if curves:
+        ep = np.array([c["episode"] for c in curves])
+        for ax, key in zip(axes, ("reward", "loading_time"), strict=True):
+            y = np.array([c[key] for c in curves])
+            w = max(1, len(y) // 50)
+            smooth = np.convolve(y, np.ones(w) / w, mode="valid")
+            ax.plot(ep[w - 1 :], smooth, color="0.6", lw=1, label="training (dream, exploring)")
+    if evals:
+        ep = [e["episodes"] for e in evals]
+        for ax, key in zip(axes, ("reward", "loading_time"), strict=True):
+            ax.plot(ep, [e[f"dream_{key}"] for e in evals], "o-", label="dream (mean action)")
+            if any(np.isfinite(e.get(f"field_{key}", np.nan)) for e in evals):
+                ax.plot(ep, [e.get(f"field_{key}", np.nan) for e in evals], "s-", label="field")
+    axes[0].set_ylabel("reward min(m / w1, 1)")
+    axes[1].set_ylabel("loading time [s]")
+    axes[1].set_xlabel("episodes")
+    axes[0].legend(fontsize=8)
+    axes[0].set_title("wm_controller learning curves (Fig. 13 style)")
+    fig.tight_layout()
+    with savedmodel.atomic_file(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+
+
+class AgentResult(NamedTuple):
+    """What `train_agent` did."""
+
+    directory: Path
+    episodes: int
+    timesteps: int
+    seconds: float
+    timing: dict
+    evals: list[dict]
+
+
+def _make_ppo(env: Any, config: AgentConfig, tb_dir: Path):
+    from stable_baselines3 import PPO
+
+    kwargs = {**TABLE1.ppo_kwargs(), "n_steps": config.steps_per_env()}
+    return PPO(
+        "MlpPolicy",
+        env,
+        policy_kwargs={"net_arch": {"pi": [HIDDEN], "vf": [HIDDEN]}, "activation_fn": nn.Tanh},
+        seed=config.seed,
+        device=config.device,
+        tensorboard_log=str(tb_dir),
+        verbose=0,
+        **kwargs,
+    )
+
+
+def train_agent(
+    model_dir: str | Path,
+    data: str | Path,
+    out: str | Path,
+    config: AgentConfig = AgentConfig(),
+    resume: bool = False,
+    progress: bool = True,
+) -> AgentResult:
+    """Train the wm_controller with PPO in the dream; see the module docstring."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+    from tqdm import tqdm
+
+    from dreamfill.dream import BatchedDreamEnv
+    from dreamfill.dream.priming import load_fills
+
+    t_start = time.perf_counter()
+    out = Path(out)
+    last_dir, best_dir = out / savedmodel.LAST, out / savedmodel.BEST
+    if config.episodes < 1 or config.n_envs < 1 or config.eval_every < 1:
+        raise ConfigError("episodes, n_envs and eval_every must be positive integers")
+    state: dict = {}
+    if resume:
+        if not (last_dir / savedmodel.META).is_file():
+            raise CheckpointError(f"{last_dir}: nothing to resume ({savedmodel.META} missing)")
+        savedmodel.read_meta(last_dir, KIND)
+        state = savedmodel.load_tensors(last_dir, TRAINING_STATE)
+        saved = savedmodel.read_json(last_dir / savedmodel.CONFIG)["agent"]
+        config = replace(AgentConfig(**saved), episodes=config.episodes)
+    elif out.exists() and any(out.iterdir()):
+        raise CheckpointError(f"{out}: exists and is not empty; pick another --out or --resume")
+    world_dir = savedmodel.resolve(model_dir, "world model")
+    fills, source = load_fills(data)
+    entry = (
+        EntryProgram.from_dict(savedmodel.read_json(last_dir / ENTRY))
+        if resume
+        else default_entry(fills, config.entry_ticks)
+    )
+    from dreamfill.field.materials import MATERIALS
+
+    materials = [m for m in sorted(fills["material"].unique().to_list()) if m in MATERIALS]
+    out.mkdir(parents=True, exist_ok=True)
+    timer = _Timer()
+
+    class TimedEnv(VecEnvWrapper):
+        def reset(self):
+            return self.venv.reset()
+
+        def step_wait(self):
+            t0 = time.perf_counter()
+            res = self.venv.step_wait()
+            timer.dream += time.perf_counter() - t0
+            return res
+
+    done_eps = int(state.get("episodes", 0))
+    first_eps = done_eps
+    dream_seed = config.seed + 7919 * done_eps
+    env = TimedEnv(BatchedDreamEnv(config.n_envs, world_dir, fills, config.kappa, config.w1,
+                                   seed=dream_seed, time_limit=config.time_limit,
+                                   device=config.device))  # fmt: skip
+    eval_env = BatchedDreamEnv(config.eval_dreams, world_dir, fills, config.kappa, config.w1,
+                               seed=config.seed + 1, time_limit=config.time_limit,
+                               device=config.device)  # fmt: skip
+    ppo = _make_ppo(env, config, out / "tensorboard")
+    if state:
+        ppo.policy.load_state_dict(savedmodel.load_tensors(last_dir, POLICY))
+        ppo.policy.optimizer.load_state_dict(state["optimizer"])
+        ppo.num_timesteps = int(state["timesteps"])
+    curves = _read_csv(out / "curves.csv") if resume else []
+    evals = _read_csv(out / "eval.csv") if resume else []
+    best_reward = max((e["dream_reward"] for e in evals), default=-np.inf)
+    world = load_checkpoint(world_dir, map_location=config.device)
+    data_print = {"source": source, **fingerprint(fills)}
+
+    def save(dir_: Path, with_state: bool, summary: dict) -> None:
+        ts = None
+        if with_state:
+            ts = {"optimizer": ppo.policy.optimizer.state_dict(), "episodes": done_eps,
+                  "timesteps": int(ppo.num_timesteps)}  # fmt: skip
+        extra = {"data": data_print, "episodes": done_eps, "timesteps": int(ppo.num_timesteps),
+                 "eval": summary}  # fmt: skip
+        save_wm_controller(dir_, ppo.policy, world_dir, entry, config, extra, ts)
+
+    def evaluate() -> dict:
+        nonlocal best_reward
+        t0 = time.perf_counter()
+        row = {"episodes": float(done_eps), "timesteps": float(ppo.num_timesteps)}
+        dream = evaluate_in_dream(ppo, eval_env, config.eval_dreams, config.seed + 1)
+        row |= {f"dream_{k}": v for k, v in dream.items()}
+        if config.field_fillings and materials:
+            ctrl = WMController(world.model, world.normalizer, actor_from_policy(ppo.policy),
+                                entry, config.device)  # fmt: skip
+            seed = config.seed + 104_729 + len(evals)
+            field = evaluate_in_field(ctrl, config, materials, seed, config.w1)
+            row |= {f"field_{k}": v for k, v in field.items()}
+        evals.append(row)
+        for k, v in row.items():
+            ppo.logger.record(f"eval/{k}", v)
+        save(last_dir, True, row)
+        if row["dream_reward"] > best_reward:
+            best_reward = row["dream_reward"]
+            save(best_dir, False, row)
+        savedmodel.write_text_atomic(out / "curves.csv", _rows_csv(curves))
+        savedmodel.write_text_atomic(out / "eval.csv", _rows_csv(evals))
+        plot_fig13(curves, evals, out / "fig13.png")
+        spent = time.perf_counter() - t0
+        timer.eval += spent
+        timer._mark += spent  # not part of the rollout it interrupted
+        return row
+
+    bar = tqdm(total=config.episodes, initial=min(done_eps, config.episodes), unit="episode",
+               desc="train-agent", disable=not progress)  # fmt: skip
+
+    class Episodes(BaseCallback):
+        def _on_rollout_start(self) -> None:
+            now = time.perf_counter()
+            timer.train += now - timer._mark
+            timer._mark = now
+
+        def _on_rollout_end(self) -> None:
+            now = time.perf_counter()
+            timer.rollout += now - timer._mark
+            timer._mark = now
+
+        def _on_step(self) -> bool:
+            nonlocal done_eps
+            dones, infos, rewards = (
+                self.locals["dones"],
+                self.locals["infos"],
+                self.locals["rewards"],
+            )
+            for i in np.flatnonzero(dones):
+                done_eps += 1
+                row = {"episode": float(done_eps), "timesteps": float(self.num_timesteps),
+                       "reward": float(rewards[i]),
+                       "loading_time": float(infos[i]["loading_time"]),
+                       "predicted_mass": float(infos[i]["predicted_mass"])}  # fmt: skip
+                curves.append(row)
+                self.logger.record_mean("episode/reward", row["reward"])
+                self.logger.record_mean("episode/loading_time", row["loading_time"])
+                bar.update(1)
+                if done_eps % config.eval_every == 0:
+                    e = evaluate()
+                    bar.set_postfix(
+                        dream=f"{e['dream_reward']:.3f}",
+                        field=f"{e.get('field_reward', float('nan')):.3f}",
+                    )
+                if done_eps >= config.episodes:
+                    return False
+            return True
+
+    if done_eps < config.episodes:
+        timer._mark = time.perf_counter()
+        ppo.learn(total_timesteps=10**12, callback=Episodes(), reset_num_timesteps=not resume,
+                  tb_log_name="ppo", progress_bar=False)  # fmt: skip
+        timer.rollout += time.perf_counter() - timer._mark  # the rollout learn stopped in
+    bar.close()
+    if not evals or evals[-1]["episodes"] != done_eps:
+        evaluate()
+    seconds = time.perf_counter() - t_start
+    learn = timer.rollout + timer.train
+    timing = {
+        "wall_s": seconds,
+        "episodes": done_eps,
+        "timesteps": int(ppo.num_timesteps),
+        "episodes_per_s": (done_eps - first_eps) / max(learn, 1e-9),
+        "dream_s": timer.dream,
+        "rollout_s": timer.rollout,
+        "rollout_policy_and_buffer_s": timer.rollout - timer.dream,
+        "gradient_s": timer.train,
+        "eval_s": timer.eval,
+        "n_envs": config.n_envs,
+        "n_steps_per_env": config.steps_per_env(),
+    }
+    savedmodel.write_json_atomic(out / "timing.json", timing)
+    env.close()
+    eval_env.close()
+    return AgentResult(out, done_eps, int(ppo.num_timesteps), seconds, timing, evals)

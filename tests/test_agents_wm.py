@@ -1,0 +1,175 @@
+"""wm_controller: PPO in the dream end to end, reload, the same start in dream and field."""
+
+import json
+
+import numpy as np
+import polars as pl
+import pytest
+import torch
+
+from dreamfill.agents import load_controller
+from dreamfill.agents.fieldrun import run_fillings
+from dreamfill.agents.wm import (
+    AgentConfig,
+    WMController,
+    actor_from_policy,
+    default_entry,
+    load_wm_controller,
+    make_actor,
+    train_agent,
+)
+from dreamfill.controller import EntryProgram, Runtime
+from dreamfill.dataset import Normalizer
+from dreamfill.dream import BatchedDreamEnv
+from dreamfill.errors import CheckpointError
+from dreamfill.field import MACHINES, make_controller, simulate_cycles
+from dreamfill.logs.worksite import FillsConfig, simulate_fills
+from dreamfill.signals import ACTIONS, OBSERVATIONS
+from dreamfill.worldmodel.checkpoint import save_checkpoint
+from dreamfill.worldmodel.model import ModelConfig, WorldModel
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("wm")
+    path = root / "fills.parquet"
+    config = FillsConfig(machine="L576", operator="op-a", material="gravel-0-64", n=4, seed=2,
+                         faces=4)  # fmt: skip
+    fills = simulate_fills(config, path, progress=False)
+    torch.manual_seed(0)
+    model = WorldModel(ModelConfig(hidden_size=8, n_mixtures=2)).eval()
+    save_checkpoint(root / "wm", model, Normalizer.fit(fills), {"note": "untrained"})
+    return root, path, fills
+
+
+def recorded(fills, fill_id):
+    g = fills.filter(pl.col("fill_id") == fill_id).sort("t")
+    return g.select(list(OBSERVATIONS)).to_numpy(), g.select(list(ACTIONS)).to_numpy()
+
+
+def test_ppo_in_the_dream_end_to_end_and_reload(data):
+    root, path, fills = data
+    out = root / "agent"
+    config = AgentConfig(episodes=6, n_envs=4, n_steps=16, eval_every=3, eval_dreams=2,
+                         field_fillings=1)  # fmt: skip
+    r = train_agent(root / "wm", path, out, config, progress=False)
+    assert r.episodes == 6 and r.timesteps >= 6
+    for name in ("curves.csv", "eval.csv", "fig13.png", "timing.json"):
+        assert (out / name).stat().st_size > 0, name
+    assert len((out / "curves.csv").read_text().splitlines()) == 1 + 6
+    evals = (out / "eval.csv").read_text().splitlines()
+    assert evals[0].startswith("episodes,timesteps,dream_reward") and "field_reward" in evals[0]
+    assert any((out / "tensorboard").rglob("events.out.tfevents*"))
+    timing = json.loads((out / "timing.json").read_text())
+    assert timing["episodes"] == 6 and timing["dream_s"] > 0
+    ctrl = load_controller(out, "last")
+    assert isinstance(ctrl, WMController) and ctrl.hold == 15
+    again = load_wm_controller(out / "best")
+    obs, _ = recorded(fills, fills["fill_id"].min())
+    cmds = []
+    for c in (ctrl, load_wm_controller(out / "last")):
+        carry = c.initial(1)
+        seq = []
+        for o in obs:
+            carry, a = c.act(carry, o[None].astype(np.float32))
+            seq.append(a[0])
+        cmds.append(np.stack(seq))
+    np.testing.assert_array_equal(cmds[0], cmds[1])
+    k = ctrl.entry_ticks
+    assert k > 0 and np.allclose(cmds[0][:k], ctrl.entry.commands)
+    changes = np.flatnonzero(np.any(np.diff(cmds[0][k:], axis=0) != 0, axis=1)) + 1
+    assert (changes % 15 == 0).all()  # held for 225 ms after the entry program
+    assert again.entry_ticks == k
+    # resume continues the count
+    r2 = train_agent(root / "wm", path, out, AgentConfig(episodes=9), resume=True,
+                     progress=False)  # fmt: skip
+    assert r2.episodes == 9
+    assert len((out / "curves.csv").read_text().splitlines()) == 1 + 9
+    # a changed world model copy is refused
+    (out / "last" / "world_model" / "weights.pt").write_bytes(b"x")
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_wm_controller(out / "last")
+
+
+def test_actor_is_the_ppo_mean_action(data):
+    root, path, fills = data
+    from dreamfill.agents.wm import _make_ppo
+
+    env = BatchedDreamEnv(2, root / "wm", path, seed=0)
+    ppo = _make_ppo(env, AgentConfig(n_envs=2, n_steps=8), root / "tb")
+    z = env.reset()
+    want, _ = ppo.predict(z, deterministic=True)
+    actor = actor_from_policy(ppo.policy)
+    with torch.no_grad():
+        got = actor(torch.from_numpy(z)).numpy()
+    np.testing.assert_allclose(np.clip(got, [-1, -1, 0], 1), want, atol=1e-6)
+
+
+def test_world_model_beside_the_policy_reads_the_filling_as_the_dream_primes(data):
+    """With the entry program equal to a filling's recorded commands over the priming span, the
+    state at hand-over is the dream's primed state of that filling."""
+    root, path, fills = data
+    env = BatchedDreamEnv(1, root / "wm", path, seed=0)
+    dreamer = env.dreamer
+    i = 0
+    p = int(dreamer.priming.lengths[i])
+    obs, act = recorded(fills, int(dreamer.priming.fill_ids[i]))
+    dreamer._prime(np.array([i]))
+    from dreamfill.worldmodel.checkpoint import load_checkpoint
+
+    ck = load_checkpoint(root / "wm")
+    ctrl = WMController(ck.model, ck.normalizer, make_actor(6 + 16), EntryProgram(act[:p]))
+    carry = ctrl.initial(1)
+    for o in obs[:p]:
+        carry, _ = ctrl.act(carry, o[None].astype(np.float32))
+    torch.testing.assert_close(carry.h[0], dreamer._cache_h[i], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(carry.c[0], dreamer._cache_c[i], atol=1e-5, rtol=1e-5)
+
+
+class Reader:
+    """Reads the samples, never overrides the runtime's entry program (a hand-over probe)."""
+
+    name, hold = "reader", 1
+
+    def __init__(self, entry):
+        self.entry = entry
+
+    def initial(self, n):
+        return np.zeros(n)
+
+    def act(self, carry, obs):
+        return carry + 1, np.tile([1.0, 0.4, 0.3], (len(obs), 1))
+
+
+def test_first_observation_the_policy_sees_is_distributed_alike():
+    """Dream side: recorded operator fillings at the end of the priming span (what the dream
+    primes on). Machine side: the runtime's entry program on fresh piles of the same material.
+    Without the entry program the policy would see the penetration sample instead."""
+    n = 10
+    recs, _ = simulate_cycles(
+        MACHINES["L576"],
+        ["gravel-0-64"] * n,
+        [make_controller("op-a", seed=i) for i in range(n)],
+        seed=11,
+    )
+    fills = pl.concat([
+        pl.DataFrame({"fill_id": np.full(len(r.act[r.loading]), i), "t": r.t[r.loading],
+                      **{a: r.act[r.loading][:, j] for j, a in enumerate(ACTIONS)}})
+        for i, r in enumerate(recs) if r.outcome == "filled"])  # fmt: skip
+    entry = default_entry(fills)
+    p = entry.ticks
+    dream_side = np.stack([r.obs[r.penetration_index + p] for r in recs if r.outcome == "filled"])
+    res = run_fillings(Reader(entry), "L576", ["gravel-0-64"] * n, seed=12)
+    machine = np.stack([o[p] for o in res.obs])
+    at_penetration = np.stack([o[0] for o in res.obs])
+
+    def alike(a, b):
+        scale = np.maximum(a[:, :5].std(0), b[:, :5].std(0)) + np.array([0.5, 0.5, 5, 5, 0.05])
+        return np.abs(a[:, :5].mean(0) - b[:, :5].mean(0)) <= 1.5 * scale
+
+    assert alike(dream_side, machine).all(), (dream_side.mean(0), machine.mean(0))
+    assert not alike(dream_side, at_penetration).all()
+    runtime = Runtime(Reader(entry), 1)
+    assert runtime.entry is entry
