@@ -71,3 +71,34 @@ def register(app: typer.Typer) -> None:
             f"{last.get('dream_reward', float('nan')):.3f}, field reward "
             f"{last.get('field_reward', float('nan')):.3f}"
         )
+
+    @app.command("finetune-il")
+    def finetune_il_cmd(
+        policy: Annotated[Path, typer.Option(help="baseline model directory (train-il --out)")],
+        out: Annotated[Path, typer.Option(help="model directory to write (kind baseline_rl)")],
+        material: Annotated[str, typer.Option(help="material of the target pile")] = "gravel-0-64",
+        machine: Annotated[str, typer.Option(help="machine of the field catalogue")] = "L576",
+        fillings: Annotated[int, typer.Option(help="fillings on the field, in total")] = 20,
+        parallel: Annotated[int, typer.Option(help="piles filled side by side")] = 1,
+        eval_fillings: Annotated[
+            int, typer.Option(help="test fillings before and after (not part of the fine-tune)")
+        ] = 0,
+        seed: Annotated[int, typer.Option(help="seed")] = 0,
+        overwrite: Annotated[bool, typer.Option(help="replace an existing --out")] = False,
+    ) -> None:
+        """Fine-tune the baseline with RL (AWR, dense reward) on the target pile in 20 fillings."""
+        from dreamfill.agents.finetune import FinetuneConfig, finetune_il
+
+        config = FinetuneConfig(material=material, machine=machine, fillings=fillings,
+                                parallel=parallel, eval_fillings=eval_fillings,
+                                seed=seed)  # fmt: skip
+        r = finetune_il(policy, out, config, overwrite=overwrite)
+        ok = sum(row["outcome"] == "filled" for row in r.fillings)
+        typer.echo(f"wrote {out}: {len(r.fillings)} fillings ({ok} filled) in {r.seconds:.1f} s")
+        for label, s in (("before", r.before), ("after", r.after)):
+            if s:
+                typer.echo(
+                    f"  {label}: mass {s['mass_mean']:.0f} kg, loading time "
+                    f"{s['loading_time_mean']:.2f} s, success {s['success_rate']:.0%}, reward "
+                    f"{s['reward_mean']:.3f} over {s['fillings']} fillings"
+                )
