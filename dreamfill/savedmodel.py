@@ -341,6 +341,33 @@ def load_tensors(
         raise CheckpointError(f"{path}: corrupt, cannot be read ({err})") from err
 
 
+def load_state_dict(module: Any, directory: str | Path, name: str, what: str = "") -> Any:
+    """Load the tensors of `directory/name` into `module`; a CheckpointError if they do not fit
+    its architecture (`what` says where the architecture came from)."""
+    state = load_tensors(directory, name)
+    try:
+        module.load_state_dict(state)
+    except (RuntimeError, TypeError, AttributeError) as err:
+        where = f" in {what}" if what else ""
+        raise CheckpointError(
+            f"{Path(directory) / name}: weights do not fit the architecture{where} ({err})"
+        ) from err
+    return module
+
+
+def csv_text(rows: list[dict]) -> str:
+    """Rows (dicts with the same keys) as CSV text, header from the first row."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    if rows:
+        writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+    return buf.getvalue()
+
+
 def config_field(config: dict, key: str, path: Path, expected: str) -> Any:
     """config[key], or a CheckpointError naming the file, the field and the expected form."""
     if not isinstance(config, dict) or key not in config:

@@ -14,8 +14,6 @@ the penetration sample on.
 
 from __future__ import annotations
 
-import csv
-import io
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -265,18 +263,9 @@ def save_baseline(
         {"model": asdict(net.config), "train": train or {}},
         tensors={WEIGHTS: state},
         extra=extra,
-        text_files={CURVES: curves_csv(curves)} if curves else None,
+        text_files={CURVES: savedmodel.csv_text(curves)} if curves else None,
         overwrite=overwrite,
     )
-
-
-def curves_csv(rows: list[dict]) -> str:
-    """Rows of numbers as CSV text (header from the first row)."""
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    return buf.getvalue()
 
 
 def load_cnn(directory: str | Path, kinds: tuple[str, ...] = KINDS) -> tuple[CNNPolicy, dict]:
@@ -293,14 +282,7 @@ def load_cnn(directory: str | Path, kinds: tuple[str, ...] = KINDS) -> tuple[CNN
             f"{cfg_path}: field 'model' must hold ILConfig's fields "
             f"{list(asdict(ILConfig()))} ({err})"
         ) from err
-    net = CNNPolicy(config)
-    state = savedmodel.load_tensors(directory, WEIGHTS)
-    try:
-        net.load_state_dict(state)
-    except (RuntimeError, TypeError, AttributeError) as err:
-        raise CheckpointError(
-            f"{directory / WEIGHTS}: weights do not fit the architecture in {cfg_path} ({err})"
-        ) from err
+    net = savedmodel.load_state_dict(CNNPolicy(config), directory, WEIGHTS, str(cfg_path))
     return net.eval(), meta
 
 

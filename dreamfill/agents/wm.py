@@ -42,7 +42,6 @@ dream's own step, on real observations; its MDN is not used.
 from __future__ import annotations
 
 import csv
-import io
 import math
 import shutil
 import time
@@ -271,11 +270,7 @@ def load_wm_controller(directory: str | Path, device: str = "cpu") -> WMControll
             f"{cfg_path}: field 'actor.obs_dim' is {shape.get('obs_dim')!r}, expected {expected} "
             f"(6 + 2 × the world model's {ckpt.model.hidden_size} units)"
         )
-    actor = make_actor(expected)
-    try:
-        actor.load_state_dict(savedmodel.load_tensors(directory, ACTOR))
-    except (RuntimeError, TypeError, AttributeError) as err:
-        raise CheckpointError(f"{directory / ACTOR}: not the actor of {cfg_path} ({err})") from err
+    actor = savedmodel.load_state_dict(make_actor(expected), directory, ACTOR, str(cfg_path))
     try:
         entry = EntryProgram.from_dict(savedmodel.read_json(directory / ENTRY))
     except (KeyError, TypeError, ValueError) as err:
@@ -303,15 +298,6 @@ class _Timer:
     def __init__(self) -> None:
         self.dream = self.rollout = self.train = self.eval = 0.0
         self._mark = time.perf_counter()
-
-
-def _rows_csv(rows: list[dict]) -> str:
-    buf = io.StringIO()
-    if rows:
-        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
-        w.writeheader()
-        w.writerows(rows)
-    return buf.getvalue()
 
 
 def _read_csv(path: Path) -> list[dict]:
@@ -512,8 +498,8 @@ def train_agent(
         if row["dream_reward"] > best_reward:
             best_reward = row["dream_reward"]
             save(best_dir, False, row)
-        savedmodel.write_text_atomic(out / "curves.csv", _rows_csv(curves))
-        savedmodel.write_text_atomic(out / "eval.csv", _rows_csv(evals))
+        savedmodel.write_text_atomic(out / "curves.csv", savedmodel.csv_text(curves))
+        savedmodel.write_text_atomic(out / "eval.csv", savedmodel.csv_text(evals))
         plot_fig13(curves, evals, out / "fig13.png")
         spent = time.perf_counter() - t0
         timer.eval += spent
