@@ -14,6 +14,7 @@ sample and must not wreck a policy that already fills buckets:
 - its update is the IL regression itself, weighted by exp(advantage / β): it starts stably from
   the `baseline` weights, and it can only move the policy towards commands it actually tried
   on the pile (conservative: on a machine a bad update costs a stuck bucket);
+- a trust-region term keeps it near the IL policy on the states it visited (`anchor`);
 - it needs no learned critic to bootstrap from (TD3/SAC need thousands of episodes to fit Q):
   the advantage is the sample's return minus the mean return of the buffer's fillings at the
   same loading sample.
@@ -74,12 +75,15 @@ class FinetuneConfig:
     """Fillings on the field, in total (the paper: 20)."""
     parallel: int = 1
     """Piles filled side by side (fillings / parallel each); 1: one pile, fillings in a row."""
-    noise: float = 0.15
+    noise: float = 0.1
     """Standard deviation of the exploration noise on each command (OU, 0.3 s)."""
     beta: float = 1.0
     """AWR temperature on standardised advantages."""
     max_weight: float = 20.0
     """Largest AWR weight."""
+    anchor: float = 1.0
+    """Weight of the squared distance to the starting (IL) policy's commands on the buffer's
+    samples: a trust region, so 20 noisy outcomes cannot drag the policy far."""
     epochs: int = 5
     """Passes over the buffer after each round of fillings."""
     lr: float = 3e-4
@@ -164,8 +168,11 @@ def _advantages(returns: list[np.ndarray]) -> list[np.ndarray]:
     return [a / scale for a in adv]
 
 
-def awr_update(net: CNNPolicy, buffer: list[dict], config: FinetuneConfig, gen) -> float:
-    """Advantage-weighted regression of the CNN on every sample in the buffer."""
+def awr_update(
+    net: CNNPolicy, start: CNNPolicy, buffer: list[dict], config: FinetuneConfig, gen
+) -> float:
+    """Advantage-weighted regression of the CNN on every sample in the buffer, anchored to the
+    starting policy `start`."""
     window = net.config.window
     returns = [np.cumsum(b["reward"][::-1])[::-1] for b in buffer]
     adv = _advantages(returns)
@@ -173,6 +180,8 @@ def awr_update(net: CNNPolicy, buffer: list[dict], config: FinetuneConfig, gen) 
     y = torch.from_numpy(np.concatenate([b["act"] for b in buffer]))
     w = np.minimum(np.exp(np.concatenate(adv) / config.beta), config.max_weight)
     w = torch.from_numpy((w / w.mean()).astype(np.float32))
+    with torch.no_grad():
+        prior = start(x)
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
     net.train()
     loss = torch.zeros(())
@@ -180,8 +189,9 @@ def awr_update(net: CNNPolicy, buffer: list[dict], config: FinetuneConfig, gen) 
         order = torch.randperm(len(x), generator=gen)
         for start in range(0, len(x), config.batch_size):
             idx = order[start : start + config.batch_size]
-            per = ((net(x[idx]) - y[idx]) ** 2).mean(1)
-            loss = (w[idx] * per).mean()
+            out = net(x[idx])
+            per = ((out - y[idx]) ** 2).mean(1)
+            loss = (w[idx] * per).mean() + config.anchor * ((out - prior[idx]) ** 2).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -210,6 +220,7 @@ def finetune_il(
     config.check()
     savedmodel.check_writable(out, overwrite)
     net, meta = load_cnn(policy_dir, ("baseline",))
+    start, _ = load_cnn(policy_dir, ("baseline",))
     gen = torch.Generator().manual_seed(config.seed)
     root = np.random.SeedSequence([config.seed, 0xF1E7])
     pile_seed, eval_seed, noise_seed, machine_root = root.spawn(4)
@@ -244,7 +255,7 @@ def finetune_il(
                          "return": float(rewards[i].sum())})  # fmt: skip
         bar.update(config.parallel)
         if any(len(b["obs"]) for b in buffer):
-            loss = awr_update(net, [b for b in buffer if len(b["obs"])], config, gen)
+            loss = awr_update(net, start, [b for b in buffer if len(b["obs"])], config, gen)
         bar.set_postfix(ret=f"{np.mean([r['return'] for r in rows[-config.parallel :]]):.3f}")
     bar.close()
     after = evaluate("baseline_rl")
