@@ -23,7 +23,12 @@ is above V_STILL (a dead band, so that sensor noise on a standing machine adds n
 STUCK_TIME without progress is stuck. The field judges the same rule on its true state
 (ground position, true angles); here only the six observations are used, so a machine whose
 wheels spin in place counts as moving for as long as they spin (the wheel speed includes
-slip): what a machine with these sensors can know.
+slip): what a machine with these sensors can know. Measured on field v2 (24 recorded
+fillings of four operators, `random` and `push-no-lift` on gravel and blasted rock):
+penetration and every filled loading agree to the sample; of the field's stuck fillings,
+`push-no-lift`'s (wheels spinning at about 0.3 m/s against the face) are missed here, and
+`random`'s are called stuck 1–2 s earlier (the machine creeps below V_STILL, which the
+field's true position counts as progress).
 
 Every decision is taken on the observation of the sample it is given (the sample at time
 `state.t + dt`), exactly as the field takes it after each 15 ms step.
@@ -72,8 +77,8 @@ EXIT_TIME = 2.0
 """Duration of the exit phase [s]: tilt back, break out, back away; weighed at its end."""
 EXIT_LIFT_TIME = EXIT_TIME
 """The boom lifts (u_lift = 0.5) for this long into the exit [s]."""
-EXIT_REVERSE_AFTER = 0.6
-"""The machine reverses (throttle 0.4 in reverse gear) from this long into the exit [s]."""
+EXIT_THROTTLE = 0.6
+"""Throttle through the exit: the operator brakes (then reverses) and revs for tilt and lift."""
 APPROACH_MAX = 15.0
 """An approach that has not penetrated after this long [s] is given up (truncated)."""
 PROGRESS_ANGLE = 0.5
@@ -278,8 +283,9 @@ def scripted_command(state: CycleState, obs: np.ndarray) -> np.ndarray:
     """Commands [N, 3] (ACTIONS order) of the scripted phases; zeros where loading or done.
 
     Approach: bucket and boom held flat on the ground (u = −0.2 per degree, saturated) at
-    APPROACH_THROTTLE. Exit: tilt fully back, lift at 0.5 for EXIT_LIFT_TIME, reverse at
-    throttle 0.4 from EXIT_REVERSE_AFTER into the exit. `obs` [N, 6] is the latest sample.
+    APPROACH_THROTTLE. Exit: tilt fully back, lift at 0.5 for EXIT_LIFT_TIME, EXIT_THROTTLE
+    (engine speed for the hydraulics while braking, then reversing). `obs` [N, 6] is the latest
+    sample.
     """
     obs = np.asarray(obs)  # float32 sensor values: the same arithmetic as the field's
     n = len(state.phase)
@@ -292,7 +298,7 @@ def scripted_command(state: CycleState, obs: np.ndarray) -> np.ndarray:
     elapsed = state.time_in_phase[ex]
     cmd[ex, 0] = 1.0
     cmd[ex, 1] = np.where(elapsed < EXIT_LIFT_TIME, 0.5, 0.0)
-    cmd[ex, 2] = np.where(elapsed > EXIT_REVERSE_AFTER, 0.4, 0.0)  # reverse gear
+    cmd[ex, 2] = EXIT_THROTTLE
     return cmd
 
 
