@@ -1,0 +1,104 @@
+"""CLI commands of the agents stage: train-il, train-agent, finetune-il."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+# torch, SB3 and the field are imported inside the commands (`dreamfill --help` stays fast).
+
+
+def register(app: typer.Typer) -> None:
+    """Add this stage's commands to the `dreamfill` app."""
+
+    @app.command("train-il")
+    def train_il_cmd(
+        data: Annotated[Path, typer.Option(help="imitation set: fills Parquet of one expert")],
+        out: Annotated[Path, typer.Option(help="model directory to write (kind baseline)")],
+        epochs: Annotated[int, typer.Option(help="passes over the training windows")] = 40,
+        lr: Annotated[float, typer.Option(help="Adam learning rate")] = 1e-3,
+        batch_size: Annotated[int, typer.Option(help="windows per gradient step")] = 256,
+        seed: Annotated[int, typer.Option(help="seed (split, weights, batch order)")] = 0,
+        overwrite: Annotated[bool, typer.Option(help="replace an existing --out")] = False,
+    ) -> None:
+        """Train the imitation baseline (Fig. 9: 1-D CNN over 16 samples of 5 inputs)."""
+        from dreamfill.agents.baseline import ILConfig, train_il
+
+        config = ILConfig(epochs=epochs, lr=lr, batch_size=batch_size, seed=seed)
+        r = train_il(data, out, config, overwrite=overwrite)
+        typer.echo(
+            f"wrote {out}: held-out MSE {r.test_loss:.5f} (train {r.train_loss:.5f}, "
+            f"before training {r.first_loss:.5f}), {r.epochs} epochs in {r.seconds:.1f} s"
+        )
+
+    @app.command("train-agent")
+    def train_agent_cmd(
+        model: Annotated[Path, typer.Option(help="world-model checkpoint (or train-wm run) dir")],
+        data: Annotated[Path, typer.Option(help="fills Parquet to prime the dreams on")],
+        out: Annotated[Path, typer.Option(help="run directory (last/, best/, curves, figure)")],
+        episodes: Annotated[int, typer.Option(help="dream episodes to train for")] = 30_000,
+        n_envs: Annotated[int, typer.Option(help="dreams stepped together")] = 16,
+        n_steps: Annotated[
+            int, typer.Option(help="SB3 n_steps per dream (0: ceil(512 / n_envs))")
+        ] = 0,
+        eval_every: Annotated[int, typer.Option(help="episodes between evaluations")] = 1000,
+        eval_dreams: Annotated[int, typer.Option(help="dreams per evaluation")] = 32,
+        field_fillings: Annotated[
+            int, typer.Option(help="field fillings per evaluation (0: none)")
+        ] = 8,
+        kappa: Annotated[float, typer.Option(help="dream temperature (Table 1: 1.1)")] = 1.1,
+        seed: Annotated[int, typer.Option(help="seed")] = 0,
+        device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
+        resume: Annotated[bool, typer.Option(help="continue the run in --out from last/")] = False,
+    ) -> None:
+        """Train the wm_controller: PPO (Table 1) in the dream (BatchedDreamEnv)."""
+        from dreamfill.agents.wm import AgentConfig, train_agent
+
+        config = AgentConfig(episodes=episodes, n_envs=n_envs, n_steps=n_steps,
+                             eval_every=eval_every, eval_dreams=eval_dreams,
+                             field_fillings=field_fillings, kappa=kappa, seed=seed,
+                             device=device)  # fmt: skip
+        r = train_agent(model, data, out, config, resume=resume)
+        t = r.timing
+        last = r.evals[-1] if r.evals else {}
+        typer.echo(
+            f"wrote {out}: {r.episodes} episodes, {r.timesteps} agent steps in {r.seconds:.1f} s "
+            f"({t['episodes_per_s']:.1f} episodes/s while learning; dream {t['dream_s']:.1f} s, "
+            f"rollout {t['rollout_s']:.1f} s, gradient {t['gradient_s']:.1f} s, "
+            f"evaluation {t['eval_s']:.1f} s); last evaluation: dream reward "
+            f"{last.get('dream_reward', float('nan')):.3f}, field reward "
+            f"{last.get('field_reward', float('nan')):.3f}"
+        )
+
+    @app.command("finetune-il")
+    def finetune_il_cmd(
+        policy: Annotated[Path, typer.Option(help="baseline model directory (train-il --out)")],
+        out: Annotated[Path, typer.Option(help="model directory to write (kind baseline_rl)")],
+        material: Annotated[str, typer.Option(help="material of the target pile")] = "gravel-0-64",
+        machine: Annotated[str, typer.Option(help="machine of the field catalogue")] = "L576",
+        fillings: Annotated[int, typer.Option(help="fillings on the field, in total")] = 20,
+        parallel: Annotated[int, typer.Option(help="piles filled side by side")] = 1,
+        eval_fillings: Annotated[
+            int, typer.Option(help="test fillings before and after (not part of the fine-tune)")
+        ] = 0,
+        seed: Annotated[int, typer.Option(help="seed")] = 0,
+        overwrite: Annotated[bool, typer.Option(help="replace an existing --out")] = False,
+    ) -> None:
+        """Fine-tune the baseline with RL (AWR, dense reward) on the target pile in 20 fillings."""
+        from dreamfill.agents.finetune import FinetuneConfig, finetune_il
+
+        config = FinetuneConfig(material=material, machine=machine, fillings=fillings,
+                                parallel=parallel, eval_fillings=eval_fillings,
+                                seed=seed)  # fmt: skip
+        r = finetune_il(policy, out, config, overwrite=overwrite)
+        ok = sum(row["outcome"] == "filled" for row in r.fillings)
+        typer.echo(f"wrote {out}: {len(r.fillings)} fillings ({ok} filled) in {r.seconds:.1f} s")
+        for label, s in (("before", r.before), ("after", r.after)):
+            if s:
+                typer.echo(
+                    f"  {label}: mass {s['mass_mean']:.0f} kg, loading time "
+                    f"{s['loading_time_mean']:.2f} s, success {s['success_rate']:.0%}, reward "
+                    f"{s['reward_mean']:.3f} over {s['fillings']} fillings"
+                )
