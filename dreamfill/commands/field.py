@@ -11,6 +11,26 @@ import typer
 from dreamfill.errors import ConfigError, UserError
 
 
+def _write_json_atomic(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    tmp.replace(path)
+
+
+def _budget(text: str) -> tuple[int, int]:
+    """`--budget GENERATIONSxPOPULATION`, e.g. 16x32."""
+    try:
+        gens, pop = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ConfigError(
+            f"--budget {text!r}: expected GENERATIONSxPOPULATION, e.g. 16x32"
+        ) from None
+    if gens < 1 or pop < 2:
+        raise ConfigError(f"--budget {text!r}: expected at least 1 generation and 2 candidates")
+    return gens, pop
+
+
 def register(app: typer.Typer) -> None:
     """Add this stage's commands to the `dreamfill` app."""
     field_app = typer.Typer(help="The field: physics of wheel loaders digging piles.")
@@ -40,11 +60,77 @@ def register(app: typer.Typer) -> None:
                            progress=True)  # fmt: skip
         typer.echo(format_table(result))
         if json_path is not None:
-            json_path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = json_path.with_name(f".{json_path.name}.tmp")
-            tmp.write_text(json.dumps(result, indent=2))
-            tmp.replace(json_path)
+            _write_json_atomic(json_path, result)
             typer.echo(f"wrote {json_path}")
+
+    @field_app.command("optimum")
+    def optimum_cmd(
+        json_path: Annotated[Path, typer.Option("--json", help="write the results here")],
+        material: str = typer.Option(
+            ..., help="catalogue material, 'all' (the 8 of the catalogue) or a material TOML file"
+        ),
+        machine: str = typer.Option("L576", help="catalogue machine or a machine TOML file"),
+        seed: int = typer.Option(0, help="seed of piles, machine noise, operators and searches"),
+        budget: Annotated[
+            str | None,
+            typer.Option(help="CMA-ES generations x population of each program search, e.g. 12x24"),
+        ] = None,
+        piles: Annotated[
+            int | None, typer.Option(help="pile draws every candidate is scored on")
+        ] = None,
+        heldout: Annotated[
+            int | None, typer.Option(help="fresh piles the final policies are scored on")
+        ] = None,
+        quick: bool = typer.Option(False, help="a tiny budget and pile count, to try the command"),
+        figure: Annotated[
+            Path | None,
+            typer.Option(help="figure of the best program (default: next to --json, .png)"),
+        ] = None,
+        force: bool = typer.Option(False, help="overwrite an existing --json file"),
+    ) -> None:
+        """Search the field for its best filling: constants, command programs, the fastest
+        80 % filling, against every scripted operator (issue 9's targets met / not met)."""
+        from dreamfill.dream.table1 import TABLE1
+        from dreamfill.field.materials import MATERIALS
+        from dreamfill.field.optimum import (
+            QUICK,
+            OptimumConfig,
+            format_table,
+            optimum,
+            plot_program,
+            resolve_machine,
+            resolve_material,
+        )
+
+        sizes = dict(QUICK) if quick else {}
+        if budget is not None:
+            sizes["generations"], sizes["population"] = _budget(budget)
+        for key, value in (("piles", piles), ("heldout_piles", heldout)):
+            if value is not None:
+                sizes[key] = value
+        if json_path.exists() and not force:
+            raise UserError(f"{json_path}: exists; pass --force to overwrite it")
+        materials = tuple(MATERIALS) if material == "all" else (material,)
+        resolve_machine(machine)  # a bad name or file fails before any search
+        resolved = [resolve_material(m) for m in materials]
+        config = OptimumConfig(
+            gamma=TABLE1.gamma,
+            w1=TABLE1.w1,
+            machine=machine,
+            materials=materials,
+            seed=seed,
+            **sizes,
+        )
+        result = optimum(config, progress=True)
+        typer.echo(format_table(result))
+        _write_json_atomic(json_path, result)
+        typer.echo(f"wrote {json_path}")
+        names = [m.name for m in resolved]
+        shown = config.transfer_source if config.transfer_source in names else names[0]
+        x = result["materials"][shown]["program"]["x"]
+        fig = figure or json_path.with_suffix(".png")
+        plot_program(config, materials[names.index(shown)], x, fig)
+        typer.echo(f"wrote {fig} (best program on {shown})")
 
     @field_app.command("materials")
     def materials_cmd() -> None:
