@@ -4,15 +4,13 @@ Nothing here asserts the field's targets (the field is changing); only the tool'
 """
 
 import json
-import subprocess
-import sys
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from dreamfill.dream.table1 import TABLE1
-from dreamfill.errors import ConfigError
+from dreamfill.errors import ConfigError, UserError
 from dreamfill.field import MACHINES, MATERIALS, OPERATORS, make_controller, simulate_cycles
 from dreamfill.field.optimum import (
     FILLED,
@@ -102,10 +100,10 @@ def test_a_tiny_search_improves_on_a_stuck_start_and_repeats_exactly():
     problem = make_problem(TINY, MACHINES["L576"], MATERIALS["gravel-0-64"])
     push = np.array([0.5, 0.5, 1.0])  # tilt 0, lift 0, full throttle: push-no-lift
     config = replace(TINY, population=5)
-    a = cma_search(problem, neg_return(config), push, 1, config, np.random.SeedSequence(3))
+    a = cma_search(problem, neg_return(config), push, 1, config, np.random.SeedSequence(3), 0.3)
     assert a.start_f == 0.0  # push-no-lift gets stuck on gravel: no return
     assert a.f < a.start_f and a.evaluations == 1 + 5
-    b = cma_search(problem, neg_return(config), push, 1, config, np.random.SeedSequence(3))
+    b = cma_search(problem, neg_return(config), push, 1, config, np.random.SeedSequence(3), 0.3)
     assert b.f == a.f and np.array_equal(b.x, a.x)
     # the best candidate scores its reported objective when run again in another batch
     fill = run_policies(problem, a.x[None], config)
@@ -132,8 +130,12 @@ def test_bad_material_and_config_are_user_errors(tmp_path):
 
 
 def _cli(*args):
-    cmd = [sys.executable, "-m", "dreamfill.cli", "field", "optimum", *args]
-    return subprocess.run(cmd, capture_output=True, text=True)
+    """The command in-process (the CLI's `main` turns a UserError into `error: …`, exit 2)."""
+    from typer.testing import CliRunner
+
+    from dreamfill.cli import app
+
+    return CliRunner().invoke(app, ["field", "optimum", *args])
 
 
 def test_cli_writes_json_and_figure_for_a_toml_material(tmp_path):
@@ -141,7 +143,7 @@ def test_cli_writes_json_and_figure_for_a_toml_material(tmp_path):
     mine.write_text(MATERIALS["gravel-0-64"].to_toml().replace("gravel-0-64", "my-gravel"))
     out = tmp_path / "opt.json"
     run = _cli("--material", str(mine), "--json", str(out), "--quick", "--seed", "4")
-    assert run.returncode == 0, run.stderr
+    assert run.exit_code == 0, run.output
     result = json.loads(out.read_text())
     entry = result["materials"]["my-gravel"]
     assert {
@@ -160,11 +162,11 @@ def test_cli_writes_json_and_figure_for_a_toml_material(tmp_path):
             entry[key]["search"]
         )
     assert set(entry["operators"]) == set(OPERATORS)
-    assert result["config"]["gamma"] == TABLE1.gamma
+    assert result["config"]["gamma"] == TABLE1.gamma and result["config"]["piles"] == 1
     assert (tmp_path / "opt.png").stat().st_size > 10_000
-    assert "my-gravel" in run.stdout and ("met" in run.stdout or "NOT MET" in run.stdout)
+    assert "my-gravel" in run.output and "no filling reaches 80 %" in run.output
     again = _cli("--material", str(mine), "--json", str(out), "--quick")
-    assert again.returncode == 2 and "--force" in again.stderr
+    assert isinstance(again.exception, UserError) and "--force" in str(again.exception)
 
 
 @pytest.mark.parametrize(
@@ -178,6 +180,6 @@ def test_cli_writes_json_and_figure_for_a_toml_material(tmp_path):
 )
 def test_cli_bad_input_is_a_user_error(tmp_path, args, words):
     run = _cli(*args, "--json", str(tmp_path / "x.json"))
-    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert isinstance(run.exception, UserError), run.output
     for w in words:
-        assert w in run.stderr
+        assert w in str(run.exception)

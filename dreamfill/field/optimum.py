@@ -67,12 +67,15 @@ class OptimumConfig:
     """Pile draws every candidate is scored on (the same for all candidates)."""
     heldout_piles: int = 16
     """Fresh pile draws the final policies and the operators are scored on as well."""
-    segments: int = 10
+    segments: int = 8
     """Segments of a command program."""
     max_segment: int = 8
     """Longest segment, in agent steps (225 ms); each lasts 1 to this many."""
     sigma0: float = 0.3
-    """Initial CMA-ES step size, on parameters scaled to [0, 1]."""
+    """Initial CMA-ES step size of the constant search, on parameters scaled to [0, 1]."""
+    sigma0_warm: float = 0.1
+    """Initial step size of the program and fastest-filling searches, which start from a
+    found candidate (a larger step loses it: every segment moves at once)."""
     fill_share: float = 0.8
     """Share of the heaped capacity (× fill factor × density of the pile) the fastest-filling
     search must reach."""
@@ -411,6 +414,7 @@ def cma_search(
     generations: int,
     config: OptimumConfig,
     seed: np.random.SeedSequence,
+    sigma0: float,
     desc: str = "search",
     progress: bool = False,
 ) -> Search:
@@ -430,7 +434,7 @@ def cma_search(
         "maxiter": generations,
         "tolflatfitness": generations + 1,  # a flat start (all stuck) is not a reason to stop
     }
-    es = cma.CMAEvolutionStrategy(x0.tolist(), config.sigma0, opts)
+    es = cma.CMAEvolutionStrategy(x0.tolist(), sigma0, opts)
     bar = range(generations)
     if progress:
         from tqdm import tqdm
@@ -510,6 +514,7 @@ def optimise_material(
         max(1, (config.generations + 1) // 2),
         config,
         _stream(config, material, 6),
+        config.sigma0,
         f"{name} constant",
         progress,
     )
@@ -521,6 +526,7 @@ def optimise_material(
         config.generations,
         config,
         _stream(config, material, 7),
+        config.sigma0_warm,
         f"{name} program",
         progress,
     )
@@ -541,6 +547,7 @@ def optimise_material(
         config.generations,
         config,
         _stream(config, material, 8),
+        config.sigma0_warm,
         f"{name} fastest",
         progress,
     )
