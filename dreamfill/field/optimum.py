@@ -565,16 +565,19 @@ def optimise_material(
         k = len(piles)
         target = np.tile(config.fill_share * heaped_mass(machine, piles), len(xs) + len(OPERATORS))
         fill = run_policies(problem, xs, config, heldout=heldout, operators=list(OPERATORS))
-        keys = [*policies, *(f"op:{o}" for o in OPERATORS)]
+        keys = [*policies, *(f"operator {o}" for o in OPERATORS)]
         for j, key in enumerate(keys):
             summary = summarise(fill, np.arange(j * k, (j + 1) * k), target, config)
-            if key.startswith("op:"):
-                entry.setdefault("operators", {}).setdefault(key[3:], {})[split] = summary
+            if key.startswith("operator "):
+                entry.setdefault("operators", {}).setdefault(key[9:], {})[split] = summary
             else:
                 entry.setdefault(key, {})[split] = summary
         t_fast, row = _fastest_reached(fill, target)
         if t_fast < fastest_any:
-            fastest_any, fastest_by = t_fast, f"{keys[row // k].removeprefix('op:')} ({split})"
+            fastest_any, fastest_by = (
+                t_fast,
+                f"{_LABELS.get(keys[row // k], keys[row // k])} ({split} piles)",
+            )
         ratios.append(_power_ratio(fill))
     entry["constant"]["u"] = _program_json(const.x, config)["segments"][0]["u"]
     entry["program"].update(_program_json(best_x, config))
@@ -594,6 +597,9 @@ def optimise_material(
     entry["fastest_reached_by"] = fastest_by
     entry["max_power_ratio_any"] = None if np.isnan(ratios).all() else float(np.nanmax(ratios))
     return entry, policies
+
+
+_LABELS = {"constant": "best constant", "program": "best program", "fastest": "fastest program"}
 
 
 def cross_material(
