@@ -183,3 +183,18 @@ def test_cli_bad_input_is_a_user_error(tmp_path, args, words):
     assert isinstance(run.exception, UserError), run.output
     for w in words:
         assert w in str(run.exception)
+
+
+@pytest.mark.slow
+def test_same_seed_same_numbers_and_a_material_alone_as_in_a_set():
+    from dreamfill.field.optimum import QUICK, optimum
+
+    config = OptimumConfig(gamma=TABLE1.gamma, materials=("sand-0-4",), **QUICK)
+    alone = optimum(config)
+    both = optimum(replace(config, materials=("gravel-3-10", "sand-0-4")))
+    assert json.dumps(alone["materials"]["sand-0-4"]) == json.dumps(both["materials"]["sand-0-4"])
+    other = optimum(replace(config, seed=1))
+    assert (
+        other["materials"]["sand-0-4"]["program"]["x"]
+        != alone["materials"]["sand-0-4"]["program"]["x"]
+    )
