@@ -198,3 +198,16 @@ def test_same_seed_same_numbers_and_a_material_alone_as_in_a_set():
         other["materials"]["sand-0-4"]["program"]["x"]
         != alone["materials"]["sand-0-4"]["program"]["x"]
     )
+
+
+def test_peak_power_is_the_loading_maximum_of_drive_plus_hydraulic():
+    config = OptimumConfig(gamma=0.99, piles=2)
+    problem = make_problem(config, MACHINES["L576"], MATERIALS["gravel-8-16"])
+    fill = run_policies(problem, np.array([[0.8, 0.9, 1.0]]), config, trace=True)
+    if fill.p_rated is None:
+        pytest.skip("the field has no engine model")
+    tr = fill.trace
+    loading = tr["phase"] == 1
+    want = np.where(loading, tr["power"], -np.inf).max(axis=0)
+    assert fill.peak_power.tolist() == want.tolist()
+    assert (fill.peak_power_cycle >= fill.peak_power).all()

@@ -168,7 +168,7 @@ def engine_power(f: Field) -> tuple[np.ndarray, float] | None:
     None where the field has no engine model (its first version). The one place that asks."""
     if not hasattr(f, "p_drive"):
         return None
-    return np.asarray(f.p_drive) + np.asarray(f.p_hyd), float(f.g.p_rated)
+    return f.power(), float(f.g.p_rated)
 
 
 def rollout(
