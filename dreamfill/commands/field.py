@@ -90,7 +90,6 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Search the field for its best filling: constants, command programs, the fastest
         80 % filling, against every scripted operator (issue 9's targets met / not met)."""
-        from dreamfill.dream.table1 import TABLE1
         from dreamfill.field.materials import MATERIALS
         from dreamfill.field.optimum import (
             QUICK,
@@ -101,6 +100,7 @@ def register(app: typer.Typer) -> None:
             resolve_machine,
             resolve_material,
         )
+        from dreamfill.table1 import TABLE1
 
         sizes = dict(QUICK) if quick else {}
         if budget is not None:

@@ -39,6 +39,7 @@ from dreamfill.field.pile import PileBatch, make_piles
 from dreamfill.field.seeding import seed_sequences
 from dreamfill.field.sim import APPROACH_MAX, DONE, EXIT_TIME, LOADING, OUTCOMES, Field
 from dreamfill.signals import ACT_HIGH, ACT_LOW, AGENT_DT, DT, T_LOAD_MAX, W1
+from dreamfill.table1 import TABLE1
 
 FILLED = OUTCOMES.index("filled")
 TRUNCATED = OUTCOMES.index("truncated")
@@ -49,9 +50,8 @@ _N_ACT = len(ACT_LOW)
 class OptimumConfig:
     """What `optimum` searches (saved with its results)."""
 
-    gamma: float
-    """γ, the discount per agent step of 225 ms (Table 1). The caller passes `TABLE1.gamma`
-    (the field stage does not import the dream stage, where Table 1 lives)."""
+    gamma: float = TABLE1.gamma
+    """γ, the discount per agent step of 225 ms (Table 1, `dreamfill/table1.py`)."""
     machine: str = "L576"
     """Catalogue machine or a machine TOML file."""
     materials: tuple[str, ...] = field(default_factory=lambda: tuple(MATERIALS))
