@@ -11,6 +11,7 @@ Frames (classic CAN, 8 bytes, standard ids; lower id = higher priority):
 | 0x050 | OPERATOR      | operator   | enable, stop (1 bit each)                              |
 | 0x100 | SENSORS_1     | machine    | theta_tilt, theta_lift, f_tilt                         |
 | 0x101 | SENSORS_2     | machine    | f_lift, v, tau_pull (same counter as its SENSORS_1)    |
+| 0x102 | WEIGHT        | machine    | m_scale (weighing system) and its validity flag        |
 | 0x200 | COMMAND       | controller | u_tilt, u_lift, u_throttle                             |
 | 0x210 | STATUS        | controller | mode, fault code, cycle phase, last sensor counter     |
 
@@ -34,7 +35,7 @@ import numpy as np
 from cantools.database.can import Database, Message, Node, Signal
 from cantools.database.conversion import BaseConversion
 
-from dreamfill.signals import ACTION_SIGNALS, OBSERVATION_SIGNALS
+from dreamfill.signals import ACTION_SIGNALS, MASS_SIGNAL, OBSERVATION_SIGNALS
 from dreamfill.signals import Signal as SignalSpec
 
 DBC_FILE = "dreamfill.dbc"
@@ -45,7 +46,8 @@ RAW_MAX = NOT_AVAILABLE - 1
 MARGIN = 0.25
 """Share of a signal's range the encoding covers beyond each end (for out-of-range readings)."""
 
-OPERATOR_ID, SENSORS_1_ID, SENSORS_2_ID, COMMAND_ID, STATUS_ID = 0x050, 0x100, 0x101, 0x200, 0x210
+OPERATOR_ID, SENSORS_1_ID, SENSORS_2_ID, WEIGHT_ID = 0x050, 0x100, 0x101, 0x102
+COMMAND_ID, STATUS_ID = 0x200, 0x210
 SENSORS_1 = tuple(s.name for s in OBSERVATION_SIGNALS[:3])
 SENSORS_2 = tuple(s.name for s in OBSERVATION_SIGNALS[3:])
 COUNTER_BYTE, CRC_BYTE = 6, 7
@@ -139,6 +141,9 @@ def build_database() -> Database:
                 "sensor sample, part 1 (every 15 ms)"),
         message(SENSORS_2_ID, "SENSORS_2", values(obs2, node) + _tail(node), machine, 15,
                 "sensor sample, part 2 (same counter as part 1)"),
+        message(WEIGHT_ID, "WEIGHT", [_value(MASS_SIGNAL, 0, node),
+                _byte("m_scale_valid", 16, "1: m_scale holds a weighing", node, 1)] + _tail(node),
+                machine, 15, "weighing system: the latest bucket weight (not an observation)"),
         message(COMMAND_ID, "COMMAND", values(ACTION_SIGNALS, machine) + _tail(machine), node,
                 15, "valve and throttle commands, one per sensor sample"),
         message(STATUS_ID, "STATUS", status, node, 15, "controller status / heartbeat"),
@@ -177,7 +182,7 @@ class Codec:
     def __init__(self, db: Database | None = None) -> None:
         self.db = db if db is not None else load_database()
         self._msg = {m.frame_id: m for m in self.db.messages}
-        for fid in (OPERATOR_ID, SENSORS_1_ID, SENSORS_2_ID, COMMAND_ID, STATUS_ID):
+        for fid in (OPERATOR_ID, SENSORS_1_ID, SENSORS_2_ID, WEIGHT_ID, COMMAND_ID, STATUS_ID):
             if fid not in self._msg:
                 raise FrameError(f"DBC has no frame with id {fid:#x}; expected dreamfill's frames")
 

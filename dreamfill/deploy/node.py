@@ -26,6 +26,7 @@ command inside the ACTIONS ranges.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from enum import IntEnum
 from typing import NamedTuple
@@ -40,6 +41,7 @@ from dreamfill.deploy.dbc import (
     SENSORS_2,
     SENSORS_2_ID,
     STATUS_ID,
+    WEIGHT_ID,
     Codec,
     FrameError,
 )
@@ -95,6 +97,10 @@ class NodeState:
     """Faults raised so far."""
     tx_counter: int = 0
     """Counter of the next COMMAND and STATUS frame."""
+    m_scale: float = 0.0
+    """The weighing system's latest reading [kg] (logged, never an input to the controller)."""
+    m_scale_valid: bool = False
+    """Whether `m_scale` holds a weighing."""
 
 
 class Sample(NamedTuple):
@@ -119,7 +125,7 @@ def _fault(state: NodeState, fault: Fault) -> NodeState:
 
 def receive(codec: Codec, state: NodeState, frame_id: int, data: bytes, t: float):
     """One received frame → (state, event). Faults land in the state (never raised)."""
-    if frame_id not in (OPERATOR_ID, SENSORS_1_ID, SENSORS_2_ID):
+    if frame_id not in (OPERATOR_ID, SENSORS_1_ID, SENSORS_2_ID, WEIGHT_ID):
         if frame_id in (COMMAND_ID, STATUS_ID):
             return state, None  # our own frames echoed back
         return state, None  # other traffic on the bus
@@ -133,6 +139,10 @@ def receive(codec: Codec, state: NodeState, frame_id: int, data: bytes, t: float
         if values["enable"] and state.mode != Mode.ACTIVE and _healthy(state, t):
             return replace(state, mode=Mode.ACTIVE, fault=Fault.NONE), Enable()
         return state, None
+    if frame_id == WEIGHT_ID:
+        m = values["m"]
+        valid = bool(values["m_scale_valid"]) and math.isfinite(m)
+        return replace(state, m_scale=m if valid else 0.0, m_scale_valid=valid), None
     if frame_id == SENSORS_1_ID:
         dropped = state.dropped + (state.pending is not None)
         part = tuple(values[n] for n in SENSORS_1)
@@ -224,6 +234,12 @@ def sensor_frames(codec: Codec, obs: np.ndarray, counter: int) -> list[tuple[int
     ]
 
 
+def weight_frame(codec: Codec, m_scale: float, valid: bool, counter: int) -> tuple[int, bytes]:
+    """The machine's side: a WEIGHT frame with the weighing system's reading."""
+    values = {"m": m_scale if valid else 0.0, "m_scale_valid": valid}
+    return WEIGHT_ID, codec.encode(WEIGHT_ID, values, counter)
+
+
 def operator_frame(codec: Codec, enable: bool, stop: bool, counter: int = 0) -> tuple[int, bytes]:
     """An OPERATOR frame."""
     return OPERATOR_ID, codec.encode(OPERATOR_ID, {"enable": enable, "stop": stop}, counter)
@@ -256,4 +272,5 @@ __all__ = [
     "outgoing",
     "receive",
     "sensor_frames",
+    "weight_frame",
 ]
