@@ -135,9 +135,9 @@ def receive(codec: Codec, state: NodeState, frame_id: int, data: bytes, t: float
         return _fault(state, Fault.BAD_FRAME), None
     if frame_id == OPERATOR_ID:
         if values["stop"]:
-            return replace(_fault(state, Fault.STOPPED), mode=Mode.DISABLED), None
-        if values["enable"] and state.mode != Mode.ACTIVE and _healthy(state, t):
-            return replace(state, mode=Mode.ACTIVE, fault=Fault.NONE), Enable()
+            return stopped(state), None
+        if values["enable"]:
+            return enable(state, t)
         return state, None
     if frame_id == WEIGHT_ID:
         m = values["m"]
@@ -165,6 +165,18 @@ def receive(codec: Codec, state: NodeState, frame_id: int, data: bytes, t: float
         return _fault(state, Fault.OUT_OF_RANGE), None
     state = replace(state, last_sample_t=t)
     return state, Sample(obs, counter, t)
+
+
+def enable(state: NodeState, t: float) -> tuple[NodeState, Enable | None]:
+    """The operator's enable: accepted (→ active, fault cleared) with a live sensor stream."""
+    if state.mode != Mode.ACTIVE and _healthy(state, t):
+        return replace(state, mode=Mode.ACTIVE, fault=Fault.NONE), Enable()
+    return state, None
+
+
+def stopped(state: NodeState) -> NodeState:
+    """The operator's stop (or the node shutting down): disabled, fault STOPPED."""
+    return replace(_fault(state, Fault.STOPPED), mode=Mode.DISABLED)
 
 
 def _healthy(state: NodeState, t: float) -> bool:
@@ -266,11 +278,13 @@ __all__ = [
     "check_timeout",
     "controller_failed",
     "deadline",
+    "enable",
     "decode_command",
     "guard",
     "operator_frame",
     "outgoing",
     "receive",
     "sensor_frames",
+    "stopped",
     "weight_frame",
 ]
