@@ -10,7 +10,7 @@ import sys
 
 import typer
 
-from dreamfill.commands import field, logs, worldmodel
+from dreamfill.commands import deploy, field, logs, worldmodel
 from dreamfill.errors import UserError
 
 app = typer.Typer(
@@ -27,7 +27,7 @@ def _root() -> None:
     """Bucket-filling controllers for wheel loaders, trained inside a learned world model."""
 
 
-for stage in (field, logs, worldmodel):
+for stage in (field, logs, worldmodel, deploy):
     stage.register(app)
 
 

@@ -319,7 +319,8 @@ def hil_processes(
     machine_bus = can.Bus(interface="virtual", channel=channel)  # the server's own bus
     cmd = [sys.executable, "-m", "dreamfill.cli", "serve-can", "--interface", "remote",
            "--channel", f"ws://{HOST}:{server.server_port}/", "--controller", controller_spec,
-           "--clock", "samples" if pacing == "lockstep" else "monotonic"]  # fmt: skip
+           "--clock", "samples" if pacing == "lockstep" else "monotonic",
+           "--seed", str(seed)]  # fmt: skip
     if log:
         cmd += ["--log", str(log), "--force"]
     child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)

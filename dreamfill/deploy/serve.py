@@ -153,7 +153,7 @@ def serve(
     logger = _Log(Path(log) if log else None, ids, overwrite)
     report = ServeReport()
     state = NodeState()
-    rt = runtime_init(controller, 1)
+    rt = None  # the runtime starts at each enable (a new filling)
     phase = int(Phase.APPROACH)
     last_sent = -np.inf
     sample_clock = clock if isinstance(clock, SampleClock) else None
@@ -186,8 +186,9 @@ def serve(
             if msg is not None and not (msg.is_error_frame or msg.is_remote_frame):
                 state, event = receive(codec, state, msg.arbitration_id, bytes(msg.data), now)
             if enabled and isinstance(event, Sample) and report.samples == 0:
-                state, _ = enable(state, now)  # as if the operator enabled at the start
-                rt = runtime_init(controller, 1)
+                state, event2 = enable(state, now)  # as if the operator enabled at the start
+                if event2 is not None:
+                    rt = runtime_init(controller, 1)
             if isinstance(event, Enable):
                 rt = runtime_init(controller, 1)  # a new filling: the old state is stale
             if isinstance(event, Sample):
