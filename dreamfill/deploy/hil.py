@@ -313,7 +313,7 @@ def hil_processes(
     from can_remote.server import RemoteServer
 
     channel = f"dreamfill-hil-{uuid.uuid4().hex[:8]}"
-    server = RemoteServer(HOST, 0, bustype="virtual", channel=channel)
+    server = RemoteServer(HOST, 0, interface="virtual", channel=channel)
     serving = threading.Thread(target=server.serve_forever, name="can-remote", daemon=True)
     serving.start()
     machine_bus = can.Bus(interface="virtual", channel=channel)  # the server's own bus
