@@ -20,6 +20,7 @@ from dreamfill.deploy.export import OnnxController, export_tick
 from dreamfill.deploy.hil import FieldMachine, direct_run, hil_processes, hil_threads
 from dreamfill.deploy.node import TIMEOUT, Fault, Mode
 from dreamfill.deploy.serve import serve
+from dreamfill.deploy.shapes import CNNShaped
 from dreamfill.errors import UserError
 from dreamfill.logs.log import read_log
 from dreamfill.signals import OBS_HIGH, OBS_LOW
@@ -91,8 +92,6 @@ def test_two_processes_over_loopback_and_the_log(tmp_path):
 
 
 def test_onnx_controller_runs_on_the_node(tmp_path):
-    from tests.test_deploy_export import CNNShaped
-
     path = export_tick(CNNShaped(seed=3), tmp_path / "cnn.onnx")
     assert isinstance(load_controller(path), OnnxController)
     hil = hil_threads(OnnxController(path), fillings=1, seed=1)

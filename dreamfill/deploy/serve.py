@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +50,8 @@ from dreamfill.signals import ACTIONS, DT, OBSERVATIONS
 
 IDLE_HEARTBEAT = 0.1
 """Without samples, the node still sends its STATUS (and the safe command) this often [s]."""
+LATENCY_KEPT = 100_000
+"""Receive → send times kept in the report (the latest ones)."""
 LOG_FLUSH_ROWS = 4000
 """Rows buffered before they go to the log writer (one minute at 15 ms)."""
 
@@ -82,6 +85,12 @@ class ServeReport:
     """The Parquet log written, if any."""
     final: NodeState | None = None
     """The node's state at the end."""
+    latency: deque = field(default_factory=lambda: deque(maxlen=LATENCY_KEPT))
+    """Receive → send time [s] of the latest answered samples (frame in hand to the COMMAND
+    and STATUS handed to the bus): decode, checks, the runtime tick, encode."""
+    latency_cpu: deque = field(default_factory=lambda: deque(maxlen=LATENCY_KEPT))
+    """The same span in the node thread's CPU time [s] (without time the thread was
+    preempted: what the path costs on a CPU of its own)."""
 
 
 class _Log:
@@ -178,6 +187,7 @@ def serve(
             due = deadline(state)
             wait = IDLE_HEARTBEAT if due is None else min(IDLE_HEARTBEAT, max(due - now, 0.0))
             msg = bus.recv(timeout=wait + 1e-4)
+            t_in, cpu_in = time.perf_counter(), time.thread_time()
             if msg is not None and sample_clock is not None and msg.arbitration_id == SENSORS_2_ID:
                 sample_clock.advance()
             now = clock()
@@ -202,6 +212,8 @@ def serve(
                 state, cmd = guard(state, action, now)
                 note_faults(before, state, now)
                 state = send(state, cmd)
+                report.latency.append(time.perf_counter() - t_in)
+                report.latency_cpu.append(time.thread_time() - cpu_in)
                 report.samples += 1
                 report.commands_active += int(state.mode == Mode.ACTIVE)
                 logger.add(event, cmd, state)
