@@ -35,6 +35,7 @@ bench: .venv
 	$(BIN)/python benchmarks/worldmodel_speed.py --json runs/bench/worldmodel.json
 	$(BIN)/python benchmarks/dream_speed.py --compile --json runs/bench/dream.json
 	$(BIN)/python benchmarks/field_predictability.py --json runs/bench/field_predictability.json
+	$(BIN)/python benchmarks/tick_latency.py --json runs/bench/tick_latency.json
 
 clean:
 	rm -rf $(VENV) runs

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -60,6 +62,8 @@ def test_bad_onnx_files_are_named(tmp_path):
         OnnxController(tmp_path / "missing.onnx")
     plain = tmp_path / "plain.onnx"
     lin = nn.Linear(6, 3)
-    torch.onnx.export(lin, (torch.zeros(1, 6),), str(plain), dynamo=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(lin, (torch.zeros(1, 6),), str(plain), dynamo=False)
     with pytest.raises(CheckpointError, match="dreamfill.format"):
         OnnxController(plain)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -184,6 +185,44 @@ def test_signal_sends_the_safe_state_before_exit(tmp_path, sig):
         server.shutdown()
         server.server_close()
     assert read_log(tmp_path / "log.parquet").data.height == 40
+
+
+def test_hil_cli_writes_the_comparison(tmp_path):
+    from typer.testing import CliRunner
+
+    from dreamfill.cli import app
+
+    out = tmp_path / "hil.json"
+    res = CliRunner().invoke(
+        app, ["hil", "--controller", "op-c", "--fillings", "1", "--seed", "4", "--json", str(out)]
+    )
+    assert res.exit_code == 0, res.output
+    doc = json.loads(out.read_text())
+    (row,) = doc["comparison"]
+    assert row["mass_rel_diff"] <= 0.01 and row["loading_time_rel_diff"] <= 0.01
+    assert row["hil"]["mass_weighed"] > 5000
+
+
+def test_cli_errors(tmp_path):
+    from typer.testing import CliRunner
+
+    from dreamfill.cli import app
+
+    res = subprocess.run(
+        [sys.executable, "-m", "dreamfill.cli", "serve-can", "--controller", "nobody"],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 2 and res.stderr.startswith("error: --controller 'nobody'")
+    for args, match in (
+        (["export", "--controller", str(tmp_path / "none"), "--out", str(tmp_path / "x.onnx")],
+         "no such file or directory"),
+        (["serve-can", "--controller", "op-a", "--interface", "remote", "--channel", "can0"],
+         "needs a ws:// URL"),
+        (["hil", "--controller", "op-a", "--machine", "L999"], "unknown machine 'L999'"),
+    ):  # fmt: skip
+        res = CliRunner().invoke(app, args)
+        assert isinstance(res.exception, UserError) and match in str(res.exception), args
 
 
 def test_bad_controller_names():

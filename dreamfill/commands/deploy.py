@@ -185,6 +185,6 @@ def register(app: typer.Typer) -> None:
         if json_path:
             run = {**args, "controller": controller, "transport": transport.value,
                    "pacing": pacing.value}  # fmt: skip
-            doc = {"args": run, "fillings": rows, **result.to_dict()}
+            doc = {"args": run, **result.to_dict(), "comparison": rows}
             write_json_atomic(json_path, json.loads(json.dumps(doc, default=str)))
             typer.echo(f"wrote {json_path}")
