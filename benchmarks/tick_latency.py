@@ -44,6 +44,7 @@ from dreamfill.deploy.export import OnnxController, export_tick  # noqa: E402
 from dreamfill.deploy.hil import FieldMachine  # noqa: E402
 from dreamfill.deploy.serve import SampleClock, serve  # noqa: E402
 from dreamfill.deploy.shapes import WMShaped  # noqa: E402
+from dreamfill.savedmodel import write_json_atomic  # noqa: E402
 from dreamfill.signals import OBS_HIGH, OBS_LOW  # noqa: E402
 from dreamfill.worldmodel.presets import model_config  # noqa: E402
 
@@ -162,9 +163,7 @@ def main() -> None:
     print(json.dumps(result, indent=2))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(f".{args.json.name}.tmp")
-        tmp.write_text(json.dumps(result, indent=2))
-        tmp.replace(args.json)
+        write_json_atomic(args.json, result)
 
 
 if __name__ == "__main__":

@@ -255,39 +255,61 @@ class HilResult:
         return d
 
 
-def hil_threads(
-    controller: Controller,
-    machine: str = "L576",
-    material: str = "gravel-0-64",
-    fillings: int = 1,
-    seed: int = 0,
-    pacing: str = "lockstep",
-    log: str | Path | None = None,
-    progress: bool = False,
-) -> HilResult:
-    """Machine and node in two threads over python-can's in-process virtual bus."""
+@dataclass(frozen=True)
+class HilConfig:
+    """One HIL run."""
+
+    machine: str = "L576"
+    """Catalogue machine."""
+    material: str = "gravel-0-64"
+    """Catalogue material of the pile."""
+    fillings: int = 1
+    """Fillings, one after another on the same pile."""
+    seed: int = 0
+    """Seed of the pile, the machine's noise and a scripted operator."""
+    pacing: str = "lockstep"
+    """`lockstep` or `realtime` (see the module docstring)."""
+    log: str | Path | None = None
+    """The node's Parquet log."""
+    progress: bool = False
+    """Show a progress bar over the fillings."""
+
+    def __post_init__(self) -> None:
+        if self.pacing not in ("lockstep", "realtime"):
+            raise UserError(f"pacing {self.pacing!r}; expected 'lockstep' or 'realtime'")
+        if self.machine not in MACHINES:
+            raise UserError(f"unknown machine {self.machine!r}; expected one of {list(MACHINES)}")
+
+
+def _drive(bus: can.BusABC, cfg: HilConfig, ready_timeout: float) -> list[Filling]:
+    link = FieldMachine(bus, Codec())
+    link.wait_ready(ready_timeout)
+    make, done = _fields(cfg.machine, cfg.material, cfg.seed, cfg.fillings)
+    return run_machine(link, make, done, cfg.fillings, cfg.pacing, progress=cfg.progress)
+
+
+def hil_threads(controller: Controller, **config) -> HilResult:
+    """Machine and node in two threads over python-can's in-process virtual bus
+    (`config`: the fields of HilConfig)."""
+    cfg = HilConfig(**config)
     channel = f"dreamfill-hil-{uuid.uuid4().hex[:8]}"
-    codec = Codec()
     node_bus = can.Bus(interface="virtual", channel=channel)
     machine_bus = can.Bus(interface="virtual", channel=channel)
     stop = threading.Event()
     report: list[ServeReport] = []
     errors: list[BaseException] = []
-    clock = SampleClock() if pacing == "lockstep" else time.monotonic
+    clock = SampleClock() if cfg.pacing == "lockstep" else time.monotonic
 
     def node() -> None:
         try:
-            report.append(serve(node_bus, controller, log=log, clock=clock, stop=stop))
+            report.append(serve(node_bus, controller, log=cfg.log, clock=clock, stop=stop))
         except BaseException as err:  # surfaced in the caller's thread
             errors.append(err)
 
     thread = threading.Thread(target=node, name="dreamfill-node", daemon=True)
     thread.start()
     try:
-        link = FieldMachine(machine_bus, codec)
-        link.wait_ready(10.0)
-        make, done = _fields(machine, material, seed, fillings)
-        result = run_machine(link, make, done, fillings, pacing, progress=progress)
+        result = _drive(machine_bus, cfg, 10.0)
     finally:
         stop.set()
         thread.join(10.0)
@@ -298,20 +320,12 @@ def hil_threads(
     return HilResult(result, report[0] if report else None)
 
 
-def hil_processes(
-    controller_spec: str,
-    machine: str = "L576",
-    material: str = "gravel-0-64",
-    fillings: int = 1,
-    seed: int = 0,
-    pacing: str = "lockstep",
-    log: str | Path | None = None,
-    progress: bool = False,
-) -> HilResult:
+def hil_processes(controller_spec: str, **config) -> HilResult:
     """Machine here, node in a `dreamfill serve-can` child, over python-can-remote on
     127.0.0.1 (a websocket server bound to loopback only, on a free port)."""
     from can_remote.server import RemoteServer
 
+    cfg = HilConfig(**config)
     channel = f"dreamfill-hil-{uuid.uuid4().hex[:8]}"
     server = RemoteServer(HOST, 0, interface="virtual", channel=channel)
     serving = threading.Thread(target=server.serve_forever, name="can-remote", daemon=True)
@@ -319,16 +333,13 @@ def hil_processes(
     machine_bus = can.Bus(interface="virtual", channel=channel)  # the server's own bus
     cmd = [sys.executable, "-m", "dreamfill.cli", "serve-can", "--interface", "remote",
            "--channel", f"ws://{HOST}:{server.server_port}/", "--controller", controller_spec,
-           "--clock", "samples" if pacing == "lockstep" else "monotonic",
-           "--seed", str(seed)]  # fmt: skip
-    if log:
-        cmd += ["--log", str(log), "--force"]
+           "--clock", "samples" if cfg.pacing == "lockstep" else "monotonic",
+           "--seed", str(cfg.seed)]  # fmt: skip
+    if cfg.log:
+        cmd += ["--log", str(cfg.log), "--force"]
     child = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
     try:
-        link = FieldMachine(machine_bus, Codec())
-        link.wait_ready(60.0)
-        make, done = _fields(machine, material, seed, fillings)
-        result = run_machine(link, make, done, fillings, pacing, progress=progress)
+        result = _drive(machine_bus, cfg, 60.0)
     finally:
         child.terminate()  # SIGTERM: the node sends the safe state, then exits
         try:
