@@ -2,12 +2,15 @@
 
     python benchmarks/tick_latency.py [--json FILE] [--ticks 3000] [--preset paper]
 
-One thread. The controller is `wm_controller`-shaped (`dreamfill.deploy.shapes.WMShaped`:
-the world model's LSTM state update plus a 64-tanh MLP policy on z = (x̂, h, c)) at the
-preset's size (`paper`: LSTM 512). Timed:
+One thread. The controller is a `wm_controller` (`dreamfill.agents.wm.WMController`: the world
+model's LSTM state update beside the 64-tanh actor on z = (x, h, c)) at the preset's size
+(`paper`: LSTM 512), with fresh weights (the time does not depend on their values). Timed:
 
-- `torch`: one eager `tick` (batch 1, no autograd);
-- `onnxruntime`: the same tick exported with `dreamfill export`'s exporter, one session run;
+- `torch`: one eager tick of the exported module (`dreamfill.deploy.ticks.WMTick`, batch 1,
+  no autograd; the policy runs at every tick here, the worst case: with the 225 ms hold it
+  runs every 15th); `torch_wm_controller_act`: `WMController.act` itself (NumPy in and out,
+  nn.LSTM on a sequence of one);
+- `onnxruntime`: the same tick exported as `dreamfill export` does, one `OnnxController.act`;
 - `bus`: the node (`dreamfill.deploy.serve`, the runtime and its cycle included, onnxruntime
   controller) over python-can's virtual bus: from the sensor frame in hand to the COMMAND and
   STATUS handed to the bus, as the node measures it; and `round_trip`, the machine's view from
@@ -39,13 +42,16 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from dreamfill.agents.wm import WMController, make_actor  # noqa: E402
+from dreamfill.dataset import Normalizer  # noqa: E402
 from dreamfill.deploy.dbc import Codec  # noqa: E402
 from dreamfill.deploy.export import OnnxController, export_tick  # noqa: E402
 from dreamfill.deploy.hil import FieldMachine  # noqa: E402
 from dreamfill.deploy.serve import SampleClock, serve  # noqa: E402
-from dreamfill.deploy.shapes import WMShaped  # noqa: E402
+from dreamfill.deploy.ticks import tick_module  # noqa: E402
 from dreamfill.savedmodel import write_json_atomic  # noqa: E402
 from dreamfill.signals import OBS_HIGH, OBS_LOW  # noqa: E402
+from dreamfill.worldmodel.model import WorldModel  # noqa: E402
 from dreamfill.worldmodel.presets import model_config  # noqa: E402
 
 
@@ -73,15 +79,36 @@ def observations(n: int, seed: int = 0) -> np.ndarray:
     return obs
 
 
-def time_torch(module: WMShaped, obs: np.ndarray, warmup: int) -> tuple[list, list]:
-    state = module.initial_state(1)
+class EveryTick(WMController):
+    """wm_controller with hold 1: the policy decides at every tick (the worst case)."""
+
+    hold = 1
+
+
+def make_controller(preset: str) -> WMController:
+    config = model_config(preset)
+    normalizer = Normalizer(
+        obs_mean=(0.0,) * 6, obs_std=tuple((OBS_HIGH - OBS_LOW).tolist()), act_mean=(0.0,) * 3,
+        act_std=(1.0,) * 3, mass_mean=8000.0, mass_std=1500.0,
+    )  # fmt: skip
+    torch.manual_seed(0)
+    actor = make_actor(6 + 2 * config.hidden_size)
+    return EveryTick(WorldModel(config), normalizer, actor, entry=None)
+
+
+def time_torch(ctrl, obs: np.ndarray, warmup: int) -> tuple[list, list]:
+    """`ctrl.act` (a WMController) or, for a tick module, `tick` on tensors."""
+    module = None if hasattr(ctrl, "act") else ctrl
+    carry = module.initial_state(1) if module is not None else ctrl.initial(1)
     out, cpu = [], []
     with torch.inference_mode():
         for k, x in enumerate(tqdm(obs, desc="torch", leave=False)):
-            xt = torch.from_numpy(x[None])
             t0, c0 = time.perf_counter(), time.thread_time()
-            action, *state = module.tick(xt, *state)
-            float(action[0, 0])
+            if module is None:
+                carry, _ = ctrl.act(carry, x[None])
+            else:
+                action, *carry = module.tick(torch.from_numpy(x[None]), *carry)
+                action.numpy()
             if k >= warmup:
                 out.append(time.perf_counter() - t0)
                 cpu.append(time.thread_time() - c0)
@@ -144,16 +171,17 @@ def main() -> None:
     parser.add_argument("--preset", default="paper")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    hidden = model_config(args.preset).hidden_size
-    module = WMShaped(hidden=hidden).eval()
+    wm = make_controller(args.preset)
     obs = observations(args.ticks + args.warmup)
     with tempfile.TemporaryDirectory() as tmp:
+        module = tick_module(wm)
         ctrl = OnnxController(export_tick(module, Path(tmp) / "tick.onnx"))
         result = {
             "preset": args.preset,
-            "hidden_size": hidden,
+            "hidden_size": wm.hidden,
             "torch_version": torch.__version__,
             "torch": stats(*time_torch(module, obs, args.warmup)),
+            "torch_wm_controller_act": stats(*time_torch(wm, obs, args.warmup)),
             "onnxruntime": stats(*time_ort(ctrl, obs, args.warmup)),
         }
         node, node_cpu, trips = time_bus(ctrl, obs, args.warmup)

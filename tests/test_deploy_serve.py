@@ -21,10 +21,11 @@ from dreamfill.deploy.export import OnnxController, export_tick
 from dreamfill.deploy.hil import FieldMachine, direct_run, hil_processes, hil_threads
 from dreamfill.deploy.node import TIMEOUT, Fault, Mode
 from dreamfill.deploy.serve import serve
-from dreamfill.deploy.shapes import CNNShaped
+from dreamfill.deploy.ticks import tick_module
 from dreamfill.errors import UserError
 from dreamfill.logs.log import read_log
 from dreamfill.signals import OBS_HIGH, OBS_LOW
+from tests.test_deploy_export import baseline
 
 torch.set_num_threads(1)
 CODEC = Codec()
@@ -93,11 +94,15 @@ def test_two_processes_over_loopback_and_the_log(tmp_path):
 
 
 def test_onnx_controller_runs_on_the_node(tmp_path):
-    path = export_tick(CNNShaped(seed=3), tmp_path / "cnn.onnx")
+    ctrl = baseline(seed=3)
+    path = export_tick(tick_module(ctrl), tmp_path / "baseline.onnx")
     assert isinstance(load_controller(path), OnnxController)
     hil = hil_threads(OnnxController(path), fillings=1, seed=1)
     (d,) = direct_run(OnnxController(path), fillings=1, seed=1, codec=CODEC)
     assert hil.fillings[0] == d and d.loading_time > 0
+    (t,) = direct_run(ctrl, fillings=1, seed=1)  # the torch controller, no bus
+    assert abs(t.mass_weighed - d.mass_weighed) <= 0.01 * t.mass_weighed
+    assert abs(t.loading_time - d.loading_time) <= 0.01 * t.loading_time
 
 
 def test_watchdog_on_a_real_bus_goes_safe_within_45_ms():
@@ -216,7 +221,7 @@ def test_cli_errors(tmp_path):
     assert res.returncode == 2 and res.stderr.startswith("error: --controller 'nobody'")
     for args, match in (
         (["export", "--controller", str(tmp_path / "none"), "--out", str(tmp_path / "x.onnx")],
-         "no such file or directory"),
+         "no such controller directory"),
         (["serve-can", "--controller", "op-a", "--interface", "remote", "--channel", "can0"],
          "needs a ws:// URL"),
         (["hil", "--controller", "op-a", "--machine", "L999"], "unknown machine 'L999'"),

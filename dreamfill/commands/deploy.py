@@ -61,17 +61,13 @@ def register(app: typer.Typer) -> None:
         """Export one 15 ms tick of a controller (state in and out) as one ONNX graph."""
         from dreamfill.deploy.controllers import load_controller
         from dreamfill.deploy.export import export_tick
+        from dreamfill.deploy.ticks import tick_module
 
         if out.exists() and not force:
             raise UserError(f"{out}: exists already; not overwriting (pass --force)")
-        ctrl = load_controller(controller)
-        module = getattr(ctrl, "tick_module", None)
-        if module is None:
-            raise UserError(
-                f"{controller}: controller {getattr(ctrl, 'name', '?')!r} has no torch tick "
-                "module (`tick_module()`), so it cannot be exported"
-            )
-        path = export_tick(module(), out)
+        if not Path(controller).is_dir():
+            raise UserError(f"--controller {controller}: no such controller directory")
+        path = export_tick(tick_module(load_controller(controller)), out)
         typer.echo(f"wrote {path}")
 
     @app.command("serve-can")

@@ -22,6 +22,7 @@ class ScriptedOperator:
     """
 
     hold = 1
+    entry = None
 
     def __init__(self, name: str, seed: int = 0) -> None:
         if name not in OPERATORS and name not in REFERENCE_POLICIES:
@@ -54,13 +55,8 @@ def load_controller(spec: str | Path, seed: int = 0) -> Controller:
 
         return OnnxController(path)
     if path.is_dir():
-        try:
-            from dreamfill.agents import load_controller as load_saved  # type: ignore
-        except ImportError:
-            raise UserError(
-                f"{path}: saved controller directories load through dreamfill.agents, which "
-                "this installation does not have; export it to .onnx or name an operator"
-            ) from None
+        from dreamfill.agents import load_controller as load_saved
+
         return load_saved(path)
     if str(spec) in OPERATORS or str(spec) in REFERENCE_POLICIES:
         return ScriptedOperator(str(spec), seed)

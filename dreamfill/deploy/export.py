@@ -5,6 +5,7 @@ A controller exports if it provides a torch module with the *tick signature*::
     class TickModule(nn.Module):
         name: str                     # controller name, e.g. "wm_controller"
         hold: int                     # ticks the runtime holds each command (1, or 15)
+        entry: EntryProgram | None    # the runtime's entry program (dreamfill.controller)
         def initial_state(self, n: int) -> tuple[Tensor, ...]   # each [n, ...] float32
         def tick(self, obs: Tensor, *state: Tensor) -> tuple[Tensor, ...]   # (action, *state)
 
@@ -12,8 +13,9 @@ A controller exports if it provides a torch module with the *tick signature*::
 order; the state tensors (the world model's h and c, the last command, a CNN's window, …) go
 in and come out unchanged in number, shape and dtype. `export_tick` writes one ONNX graph of
 `tick` with inputs `obs, state_0 … state_k` and outputs `action, state_out_0 … state_out_k`
-(batch axis dynamic), and stores in the model's metadata the name, hold, state shapes and
-their initial rows, the signal order and the dreamfill version. `OnnxController` reads them
+(batch axis dynamic), and stores in the model's metadata the name, hold, entry program, state
+shapes and their initial rows, the signal order and the dreamfill version. `ticks.py` has the
+tick modules of `wm_controller` and `baseline`. `OnnxController` reads them
 back and implements the controller interface (`initial(n)`, `act(carry, obs)`), so the
 runtime and the CAN node run an .onnx file as they run a controller directory.
 """
@@ -33,6 +35,7 @@ import torch
 from torch import nn
 
 import dreamfill
+from dreamfill.controller import EntryProgram
 from dreamfill.errors import CheckpointError
 from dreamfill.signals import ACTIONS, OBSERVATIONS
 
@@ -76,6 +79,10 @@ def export_tick(module: nn.Module, path: str | Path, batch: int = 2) -> Path:
         # The TorchScript-based exporter: it needs no onnxscript and traces the tick as is.
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
+            # shape checks inside nn.LSTM become constants, and the exporter's batch-size
+            # caution does not apply: h and c are graph inputs (tested with batches)
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            warnings.filterwarnings("ignore", "Exporting a model to ONNX with a batch_size")
             torch.onnx.export(
                 _Tick(module),
                 (obs, *state),
@@ -88,6 +95,7 @@ def export_tick(module: nn.Module, path: str | Path, batch: int = 2) -> Path:
             )
         model = onnx.load(tmp)
         initial = module.initial_state(1)
+        entry = getattr(module, "entry", None)
         meta = {
             "dreamfill.format": FORMAT,
             "dreamfill.version": dreamfill.__version__,
@@ -99,6 +107,7 @@ def export_tick(module: nn.Module, path: str | Path, batch: int = 2) -> Path:
                 [s[0].detach().float().reshape(-1).tolist() for s in initial]
             ),
             "dreamfill.state_shapes": json.dumps([list(s.shape[1:]) for s in initial]),
+            "dreamfill.entry": json.dumps(entry.to_dict() if entry is not None else None),
         }
         for key, value in meta.items():
             entry = model.metadata_props.add()
@@ -147,6 +156,9 @@ class OnnxController:
                     f"expected {list(names)}"
                 )
         self.name = meta["dreamfill.name"]
+        entry = json.loads(meta.get("dreamfill.entry", "null"))
+        self.entry = EntryProgram.from_dict(entry) if entry is not None else None
+        """The entry program the runtime sends first (`dreamfill.controller`), as exported."""
         self.hold = int(meta["dreamfill.hold"])
         shapes = json.loads(meta["dreamfill.state_shapes"])
         rows = json.loads(meta["dreamfill.initial_state"])

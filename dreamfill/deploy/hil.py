@@ -104,6 +104,7 @@ def direct_run(
     With `codec`, observations and commands pass through the DBC's coding as on the bus.
     """
     make, done = _fields(machine, material, seed, fillings)
+    entry = getattr(controller, "entry", None)
     out = []
     for i in range(fillings):
         field = make(i)
@@ -111,7 +112,7 @@ def direct_run(
         k = 0
         while field.phase[0] != Phase.DONE and k < MAX_CYCLE_SAMPLES:
             obs = _quantize(codec, OBSERVATIONS, field.obs[0].astype(np.float32))
-            rt, tick = run_tick(controller, rt, obs[None])
+            rt, tick = run_tick(controller, rt, obs[None], entry)
             field.step(_quantize(codec, ACTIONS, tick.command[0])[None])
             k += 1
         out.append(_result(field, k))

@@ -163,6 +163,7 @@ def serve(
     report = ServeReport()
     state = NodeState()
     rt = None  # the runtime starts at each enable (a new filling)
+    entry = getattr(controller, "entry", None)
     phase = int(Phase.APPROACH)
     last_sent = -np.inf
     sample_clock = clock if isinstance(clock, SampleClock) else None
@@ -205,7 +206,7 @@ def serve(
                 action = SAFE
                 if state.mode == Mode.ACTIVE:
                     try:
-                        rt, tick = run_tick(controller, rt, event.obs[None])
+                        rt, tick = run_tick(controller, rt, event.obs[None], entry)
                         action, phase = tick.command[0], int(tick.phase[0])
                     except Exception:  # any controller failure is a fault, never a crash
                         state = controller_failed(state)
