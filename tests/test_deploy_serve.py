@@ -72,12 +72,9 @@ def test_lockstep_hil_is_the_direct_run_through_the_coding():
     ctrl = ScriptedOperator("op-a", seed=2)
     hil = hil_threads(ctrl, fillings=1, seed=5)
     coded = direct_run(ScriptedOperator("op-a", seed=2), fillings=1, seed=5, codec=CODEC)
-    plain = direct_run(ScriptedOperator("op-a", seed=2), fillings=1, seed=5)
-    (h,), (c,), (d,) = hil.fillings, coded, plain
-    assert h == c  # bit for bit: the bus only adds the DBC's coding
-    assert h.mass_weighed > 5000 and h.loading_time > 3
-    assert abs(h.mass_weighed - d.mass_weighed) <= 0.01 * d.mass_weighed
-    assert abs(h.loading_time - d.loading_time) <= 0.01 * d.loading_time
+    (h,), (c,) = hil.fillings, coded
+    assert h == c  # bit for bit: the bus only adds the DBC's coding (the 1 % check against
+    assert h.mass_weighed > 5000 and h.loading_time > 3  # the plain run: the CLI test)
     assert [name for _, name in hil.node.faults] == ["STOPPED"]  # the operator's stop only
 
 
