@@ -97,10 +97,7 @@ def test_onnx_controller_runs_on_the_node(tmp_path):
     assert isinstance(load_controller(path), OnnxController)
     hil = hil_threads(OnnxController(path), fillings=1, seed=1)
     (d,) = direct_run(OnnxController(path), fillings=1, seed=1, codec=CODEC)
-    assert hil.fillings[0] == d and d.loading_time > 0
-    (t,) = direct_run(ctrl, fillings=1, seed=1)  # the torch controller, no bus
-    assert abs(t.mass_weighed - d.mass_weighed) <= 0.01 * t.mass_weighed
-    assert abs(t.loading_time - d.loading_time) <= 0.01 * t.loading_time
+    assert hil.fillings[0] == d and d.loading_time > 0  # (ONNX = torch: test_deploy_export)
 
 
 def test_watchdog_on_a_real_bus_goes_safe_within_45_ms():
