@@ -461,7 +461,7 @@ def test_compiled_dream_equals_eager(fills, norm, residual):
         out.append(np.stack(obs))
     assert np.abs(out[0] - out[1]).max() < 1e-5
     # The fused C++ cell itself, float32 and bfloat16 gates, against the eager equations.
-    from dreamfill.dream.core import lstm_gates
+    from dreamfill.worldmodel.rollout import lstm_gates
     from dreamfill.dream.kernels import fused_lstm_cell
 
     gen = torch.Generator().manual_seed(0)
@@ -479,7 +479,7 @@ def test_bf16_gates_keep_the_weights_to_16_bits():
     Plain bf16 weights (split=False) miss that bound on most outputs: they perturb the model
     itself, which biased real dreams by several percent (GateLinear's docstring).
     """
-    from dreamfill.dream.core import GateLinear
+    from dreamfill.worldmodel.rollout import GateLinear
 
     gen = torch.Generator().manual_seed(0)
     weight = 0.1 * torch.randn(256, 80, generator=gen)

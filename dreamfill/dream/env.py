@@ -6,6 +6,16 @@ The episode terminates when the decoded θ_tilt reaches the exit angle, with the
 min(m̂ / w1, 1) of Eq. (14), m̂ the model's final-mass prediction at that model step; it is
 truncated, without reward, at 22.5 s of loading.
 
+Ensembles (a `train-wm --ensemble K` directory or a list of world models): each episode
+follows one member, drawn at reset, and `info` reports at every step the members'
+disagreement over that agent step (`disagreement_x`, `disagreement_m`, normalised units; see
+`core`). `guard` lets the controller stage act on it, with u = max(disagreement_x,
+disagreement_m):
+
+- "penalty" (MOPO, Yu et al. 2020): every step's reward is r − λ·u (`guard_lambda`);
+- "terminate" (MOReL's halt, Kidambi et al. 2020): where u > `guard_threshold` the episode
+  ends there as terminated with reward 0 and `info["halted"]` True.
+
 Time limit and bootstrapping: Stable-Baselines3 bootstraps the value of a truncated episode
 (`TimeLimit.truncated`), i.e. it treats the 22.5 s limit as "the filling would have gone on".
 `time_limit="fail"` instead ends the episode as terminated with reward 0 — a filling that did
@@ -14,6 +24,8 @@ not reach the exit angle in time counts as a failure and is not bootstrapped.
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +45,45 @@ from .priming import Filter, build_priming_set
 from .table1 import KAPPA
 
 TIME_LIMITS = ("truncate", "fail")
+GUARDS = (None, "penalty", "terminate")
+
+
+@dataclass(frozen=True)
+class Guard:
+    """What the dream does with the ensemble members' disagreement (see the module doc)."""
+
+    kind: str | None = None
+    """None (report only), "penalty" (MOPO) or "terminate" (MOReL's halt)."""
+    lam: float = 1.0
+    """λ of "penalty": reward minus λ × disagreement per agent step."""
+    threshold: float = 0.5
+    """Disagreement (normalised units) above which "terminate" halts the dream."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in GUARDS:
+            raise ConfigError(f"guard must be one of {GUARDS}, got {self.kind!r}")
+        if not (math.isfinite(self.lam) and self.lam >= 0):
+            raise ConfigError(f"guard_lambda must be a finite number >= 0, got {self.lam!r}")
+        if not (math.isfinite(self.threshold) and self.threshold > 0):
+            raise ConfigError(f"guard_threshold must be a number > 0, got {self.threshold!r}")
+
+    def apply(
+        self,
+        rewards: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+        disagreement: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(rewards, terminated, truncated, halted) after the guard, all [N]."""
+        halted = np.zeros_like(terminated)
+        if self.kind == "penalty":
+            rewards = rewards - self.lam * disagreement
+        elif self.kind == "terminate":
+            halted = disagreement > self.threshold
+            rewards = np.where(halted, 0.0, rewards)
+            terminated = terminated | halted
+            truncated = truncated & ~halted
+        return rewards.astype(np.float32), terminated, truncated, halted
 
 
 def observation_space(hidden_size: int) -> spaces.Box:
@@ -67,7 +118,8 @@ def check_actions(actions: Any, n: int) -> np.ndarray:
 
 
 def check_options(time_limit: str, w1: float) -> None:
-    """The episode options both envs take: a known time-limit rule and a positive w1."""
+    """The episode options both envs take: a known time-limit rule and a positive w1 (the
+    guard's are checked by `Guard`)."""
     if time_limit not in TIME_LIMITS:
         raise ConfigError(f"time_limit must be one of {TIME_LIMITS}, got {time_limit!r}")
     if not w1 > 0:
@@ -86,9 +138,9 @@ def make_dreamer(
     precision: str,
     compile: bool,
 ) -> Dreamer:
-    """Load the world model and the priming fillings and check they belong together."""
+    """Load the world model(s) and the priming fillings and check they belong together."""
     world, norm, source = load_world(model, normalizer, device)
-    dev = world.head.weight.device
+    dev = world[0].head.weight.device
     priming = build_priming_set(data, norm, pile=pile, material=material, site=site, device=dev)
     return Dreamer(world, norm, priming, kappa, source, precision=precision, compile=compile)
 
@@ -96,6 +148,28 @@ def make_dreamer(
 def reward(mass_kg: np.ndarray, w1: float) -> np.ndarray:
     """Terminal reward of Eq. (14): min(m / w1, 1)."""
     return np.minimum(mass_kg / w1, 1.0)
+
+
+def dream_infos(dreamer: Dreamer, dream: Dream, fills: np.ndarray) -> list[dict]:
+    """The `info` of each dream: predicted mass, loading time, priming filling, member and
+    the members' disagreement."""
+    mass = dreamer.mass_kg(dream)
+    t = dream.k.cpu().numpy() * DT
+    member = dream.member.cpu().numpy()
+    dx, dm = dream.dx.cpu().numpy(), dream.dm.cpu().numpy()
+    priming = dreamer.priming
+    return [
+        {
+            "predicted_mass": float(mass[j]),
+            "loading_time": float(t[j]),
+            "fill_id": int(priming.fill_ids[f]),
+            "pile": priming.piles[f],
+            "member": int(member[j]),
+            "disagreement_x": float(dx[j]),
+            "disagreement_m": float(dm[j]),
+        }
+        for j, f in enumerate(fills)
+    ]
 
 
 class DreamEnv(gym.Env):
@@ -110,6 +184,8 @@ class DreamEnv(gym.Env):
         seed: seed of the first reset when `reset` is called without one.
         pile, material, site: prime only on fillings of these (a name or a list of names).
         time_limit: "truncate" (the paper; SB3 bootstraps) or "fail" (terminated, reward 0).
+        guard, guard_lambda, guard_threshold: what to do with an ensemble's disagreement
+            (`Guard`; see the module docstring).
         device: where to load a checkpoint directory (default: CUDA if present, else CPU).
         precision: "float32" or "bfloat16" for the LSTM's matrix multiply.
         compile: torch.compile the MDN head and sampling, and on CPU use the fused C++ LSTM
@@ -133,11 +209,15 @@ class DreamEnv(gym.Env):
         material: Filter = None,
         site: Filter = None,
         time_limit: str = "truncate",
+        guard: str | None = None,
+        guard_lambda: float = 1.0,
+        guard_threshold: float = 0.5,
         device: str | torch.device | None = None,
         precision: str = "float32",
         compile: bool = False,
     ) -> None:
         check_options(time_limit, w1)
+        self.guard = Guard(guard, float(guard_lambda), float(guard_threshold))
         self.dreamer = make_dreamer(
             model, data, kappa, normalizer, pile, material, site, device, precision, compile
         )
@@ -153,12 +233,7 @@ class DreamEnv(gym.Env):
 
     def _info(self) -> dict:
         assert self._dream is not None
-        return {
-            "predicted_mass": float(self.dreamer.mass_kg(self._dream)[0]),
-            "loading_time": float(self._dream.k[0]) * DT,
-            "fill_id": int(self.dreamer.priming.fill_ids[self._fill]),
-            "pile": self.dreamer.priming.piles[self._fill],
-        }
+        return dream_infos(self.dreamer, self._dream, np.array([self._fill]))[0]
 
     def reset(
         self, *, seed: int | None = None, options: dict | None = None
@@ -181,8 +256,11 @@ class DreamEnv(gym.Env):
             self._fill = int(where[0])
         else:
             self._fill = int(self.np_random.integers(len(priming)))
+        member = None
+        if self.dreamer.n_members > 1:
+            member = np.array([self.np_random.integers(self.dreamer.n_members)])
         noise = self.dreamer.noise(1, 1, self._generator)
-        self._dream = self.dreamer.start(np.array([self._fill]), noise)
+        self._dream = self.dreamer.start(np.array([self._fill]), noise, member)
         return self.dreamer.observation(self._dream)[0], self._info()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
@@ -198,4 +276,10 @@ class DreamEnv(gym.Env):
             terminated, truncated = True, False
         info = self._info()
         r = float(reward(np.array([info["predicted_mass"]]), self.w1)[0]) if exited[0] else 0.0
-        return self.dreamer.observation(self._dream)[0], r, terminated, truncated, info
+        u = max(info["disagreement_x"], info["disagreement_m"])
+        rs, ts, tr, halted = self.guard.apply(
+            np.array([r]), np.array([terminated]), np.array([truncated]), np.array([u])
+        )
+        info["halted"] = bool(halted[0])
+        obs = self.dreamer.observation(self._dream)[0]
+        return obs, float(rs[0]), bool(ts[0]), bool(tr[0]), info

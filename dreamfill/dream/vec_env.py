@@ -27,11 +27,20 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 
 from dreamfill.dataset import Normalizer
 from dreamfill.errors import ConfigError
-from dreamfill.signals import ACTION_REPEAT, DT, W1
+from dreamfill.signals import ACTION_REPEAT, W1
 from dreamfill.worldmodel.model import WorldModel
 
 from .core import Dream
-from .env import action_space, check_actions, check_options, make_dreamer, observation_space, reward
+from .env import (
+    Guard,
+    action_space,
+    check_actions,
+    check_options,
+    dream_infos,
+    make_dreamer,
+    observation_space,
+    reward,
+)
 from .priming import Filter
 from .table1 import KAPPA
 
@@ -53,6 +62,9 @@ class BatchedDreamEnv(VecEnv):
         material: Filter = None,
         site: Filter = None,
         time_limit: str = "truncate",
+        guard: str | None = None,
+        guard_lambda: float = 1.0,
+        guard_threshold: float = 0.5,
         device: str | torch.device | None = None,
         precision: str = "float32",
         compile: bool = False,
@@ -60,6 +72,7 @@ class BatchedDreamEnv(VecEnv):
         if not (isinstance(n_envs, int) and n_envs >= 1):
             raise ConfigError(f"n_envs must be a positive integer, got {n_envs!r}")
         check_options(time_limit, w1)
+        self.guard = Guard(guard, float(guard_lambda), float(guard_threshold))
         self.dreamer = make_dreamer(
             model, data, kappa, normalizer, pile, material, site, device, precision, compile
         )
@@ -70,6 +83,7 @@ class BatchedDreamEnv(VecEnv):
         self._generator = torch.Generator(device=self.dreamer.device)
         self._generator.seed()
         self._fills = np.zeros(n_envs, dtype=np.int64)
+        self._members = np.zeros(n_envs, dtype=np.int64)
         self._dream: Dream | None = None
         self._actions: np.ndarray | None = None
         if seed is not None:
@@ -89,19 +103,13 @@ class BatchedDreamEnv(VecEnv):
             return int(where[0])
         return int(self._rngs[i].integers(len(priming)))
 
+    def _member(self, i: int) -> int:
+        """The ensemble member dream i follows next (drawn only for an ensemble)."""
+        k = self.dreamer.n_members
+        return int(self._rngs[i].integers(k)) if k > 1 else 0
+
     def _infos(self, dream: Dream, index: np.ndarray) -> list[dict]:
-        mass = self.dreamer.mass_kg(dream)
-        t = dream.k.cpu().numpy() * DT
-        priming = self.dreamer.priming
-        return [
-            {
-                "predicted_mass": float(mass[j]),
-                "loading_time": float(t[j]),
-                "fill_id": int(priming.fill_ids[self._fills[i]]),
-                "pile": priming.piles[self._fills[i]],
-            }
-            for j, i in enumerate(index)
-        ]
+        return dream_infos(self.dreamer, dream, self._fills[index])
 
     def reset(self) -> np.ndarray:
         """Prime every dream (seeds and options from `seed`/`set_options` apply now)."""
@@ -113,8 +121,9 @@ class BatchedDreamEnv(VecEnv):
         self._fills = np.array(
             [self._choose(i, self._options[i]) for i in range(self.num_envs)], dtype=np.int64
         )
+        self._members = np.array([self._member(i) for i in range(self.num_envs)])
         noise = self.dreamer.noise(1, self.num_envs, self._generator)
-        self._dream = self.dreamer.start(self._fills, noise)
+        self._dream = self.dreamer.start(self._fills, noise, self._members)
         self.reset_infos = self._infos(self._dream, np.arange(self.num_envs))
         self._reset_seeds()
         self._reset_options()
@@ -141,6 +150,10 @@ class BatchedDreamEnv(VecEnv):
             terminated, truncated = exited | limited, np.zeros(n, dtype=bool)
         else:
             terminated, truncated = exited, limited
+        u = np.maximum(dream.dx.cpu().numpy(), dream.dm.cpu().numpy())
+        rewards, terminated, truncated, halted = self.guard.apply(rewards, terminated, truncated, u)
+        for info, h in zip(infos, halted, strict=True):
+            info["halted"] = bool(h)
         dones = terminated | truncated
         obs = dreamer.observation(dream)
         ended = np.flatnonzero(dones)
@@ -149,8 +162,9 @@ class BatchedDreamEnv(VecEnv):
                 infos[i]["terminal_observation"] = obs[i].copy()
                 infos[i]["TimeLimit.truncated"] = bool(truncated[i])
             self._fills[ended] = [self._choose(int(i), None) for i in ended]
+            self._members[ended] = [self._member(int(i)) for i in ended]
             noise = dreamer.noise(1, ended.size, self._generator)
-            fresh = dreamer.start(self._fills[ended], noise)
+            fresh = dreamer.start(self._fills[ended], noise, self._members[ended])
             where = torch.from_numpy(ended).to(dreamer.device)
             for old, new in zip(dream, fresh, strict=True):
                 old[where] = new

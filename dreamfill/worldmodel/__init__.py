@@ -1,6 +1,11 @@
 """The world model: LSTM + mixture density network (§3.1, §4.3.1)."""
 
-from dreamfill.worldmodel.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from dreamfill.worldmodel.checkpoint import (
+    Checkpoint,
+    load_checkpoint,
+    load_ensemble,
+    save_checkpoint,
+)
 from dreamfill.worldmodel.model import (
     MASS_INDEX,
     Mixture,
@@ -10,6 +15,7 @@ from dreamfill.worldmodel.model import (
     marginal,
     mixture_log_prob,
     sample,
+    sample_mixture,
 )
 
 __all__ = [
@@ -20,8 +26,10 @@ __all__ = [
     "WorldModel",
     "count_parameters",
     "load_checkpoint",
+    "load_ensemble",
     "marginal",
     "mixture_log_prob",
     "sample",
+    "sample_mixture",
     "save_checkpoint",
 ]

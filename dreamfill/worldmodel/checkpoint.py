@@ -47,6 +47,9 @@ BEST = "best"
 """In a training run directory: the checkpoint with the lowest held-out NLL."""
 LAST = "last"
 """In a training run directory: the latest checkpoint, with the state to resume from."""
+ENSEMBLE = "ensemble.json"
+"""In an ensemble directory (`train-wm --ensemble K`): the members' run directories, in order
+({"members": ["member-0", …], …}). Each member is an ordinary training run directory."""
 
 
 class Checkpoint(NamedTuple):
@@ -185,6 +188,8 @@ def resolve_checkpoint(directory: str | Path) -> Path:
     checkpoint; after a kill between the two renames of a save, the `.old` copy.
     """
     directory = Path(directory)
+    if (directory / ENSEMBLE).is_file():  # an ensemble reads as its first member
+        return resolve_checkpoint(ensemble_members(directory)[0])
     for candidate in (directory, directory / BEST):
         if (candidate / META).is_file():
             return candidate
@@ -197,6 +202,40 @@ def resolve_checkpoint(directory: str | Path) -> Path:
             f"({BEST}/{META} missing)"
         )
     raise CheckpointError(f"{directory}: no such checkpoint directory")
+
+
+def ensemble_members(directory: str | Path) -> list[Path]:
+    """The member run directories of an ensemble directory, in order."""
+    directory = Path(directory)
+    path = directory / ENSEMBLE
+    doc = _read_json(path)
+    members = doc.get("members") if isinstance(doc, dict) else None
+    if not (isinstance(members, list) and members and all(isinstance(m, str) for m in members)):
+        raise CheckpointError(
+            f"{path}: field 'members' must be a non-empty list of member directory names"
+        )
+    return [directory / m for m in members]
+
+
+def load_ensemble(
+    directory: str | Path, map_location: str | torch.device = "cpu"
+) -> list[Checkpoint]:
+    """The K members of an ensemble directory (one member for a plain checkpoint or run).
+
+    Members must share the normalisation (they are trained on the same split), or dreams
+    primed once could not feed them all: a CheckpointError names the member that differs.
+    """
+    directory = Path(directory)
+    if not (directory / ENSEMBLE).is_file():
+        return [load_checkpoint(directory, map_location)]
+    ckpts = [load_checkpoint(m, map_location) for m in ensemble_members(directory)]
+    for ckpt in ckpts[1:]:
+        if ckpt.normalizer != ckpts[0].normalizer:
+            raise CheckpointError(
+                f"{ckpt.directory}: normalizer statistics differ from {ckpts[0].directory}; "
+                "ensemble members must be trained on the same split"
+            )
+    return ckpts
 
 
 def read_meta(directory: str | Path) -> dict:

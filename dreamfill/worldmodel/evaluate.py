@@ -17,9 +17,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from dreamfill.dataset import Sequences
+from dreamfill.dataset import Batch, Sequences
 from dreamfill.signals import OBSERVATIONS, UNITS, prime_length
-from dreamfill.worldmodel.model import MASS_INDEX, WorldModel, sample
+from dreamfill.worldmodel.model import MASS_INDEX, WorldModel
+from dreamfill.worldmodel.rollout import Rollout
 
 WARMUP = 4
 """True observations fed before the model predicts on its own (§6.1)."""
@@ -48,18 +49,91 @@ def free_from(h: str, n_samples: int) -> int:
     return prime_length(n_samples) + 1 if h == "dream" else WARMUP + 1
 
 
-def _use_true(t: int, length: int, prime: torch.Tensor) -> torch.Tensor:
-    """[H·B] whether each horizon's input at step t is the true observation (horizon-major);
-    `prime` [B] holds each filling's priming samples (the dream horizon's true part)."""
+def primed_samples(h: str, n_samples: int) -> int:
+    """True samples a free-running horizon reads before it runs on its own (0: none, it is
+    teacher-forced): the dream's priming for h = dream, §6.1's warm-up (and the sample after
+    it) for h = T."""
+    if h == "dream":
+        return prime_length(n_samples)
+    return WARMUP + 1 if h == "T" else 0
+
+
+def _use_true(t: int, horizons: tuple[str, ...], primed: torch.Tensor) -> torch.Tensor:
+    """[H·B] whether each row's input at step t is the true observation (horizon-major);
+    `primed` [H·B] holds each row's priming samples (0 for teacher-forced horizons)."""
+    b = primed.shape[0] // len(horizons)
     rows = []
-    for h in HORIZONS:
-        if h == "dream":
-            rows.append(t < prime)
+    for k, h in enumerate(horizons):
+        if h in ("T", "dream"):
+            rows.append(t < primed[k * b : (k + 1) * b])
         else:
-            every = length if h == "T" else int(h)
+            every = int(h)
             true = t < WARMUP or (t - WARMUP) % every == 0
-            rows.append(torch.full(prime.shape, true, dtype=torch.bool, device=prime.device))
+            rows.append(torch.full((b,), true, dtype=torch.bool, device=primed.device))
     return torch.cat(rows)
+
+
+@torch.no_grad()
+def horizon_rollout(
+    roll: Rollout,
+    batch: Batch,
+    lengths: np.ndarray,
+    horizons: tuple[str, ...],
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every horizon of a batch of fillings as one batch of the dream's model steps.
+
+    Returns (out [H·B, L, 6], mass [H·B]) in normalised units, horizon-major: out[:, t] is
+    the prediction of x_{t+1}, mass the m̂ of each filling's last step. Teacher-forced
+    horizons (1, 10) start from the zero state; the free-running ones (T, dream) are primed
+    by `Rollout.prime` on their first `primed_samples` true samples, exactly as a dream is,
+    and then fed their own predictions and the recorded commands.
+    """
+    b, length = batch.inputs.shape[:2]
+    nh, hidden, dev = len(horizons), roll.hidden_size, roll.device
+    n = nh * b
+    inputs = batch.inputs.repeat(nh, 1, 1)  # [H·B, L, 10], horizon-major
+    true_x = inputs[..., :MASS_INDEX]
+    primed = torch.tensor(
+        [primed_samples(h, int(n_s)) for h in horizons for n_s in lengths], device=dev
+    )
+    # The dream's priming of the free-running rows: state, x̂ and m̂ after their true part.
+    h0 = torch.zeros(n, hidden, device=dev)
+    c0, x0, m0 = h0.clone(), torch.zeros(n, MASS_INDEX, device=dev), torch.zeros(n, device=dev)
+    for k, h in enumerate(horizons):
+        if h not in ("T", "dream"):
+            continue
+        rows = slice(k * b, (k + 1) * b)
+        p = primed[rows].cpu().numpy()
+        hh, cc, x_last, mix = roll.prime(batch.inputs[:, : int(p.max())], p)
+        noise = roll.noise(1, b, generator)
+        u, eps = (noise[0][0], noise[1][0]) if noise is not None else (None, None)
+        x0[rows], m0[rows] = roll.first(x_last, mix, u, eps)
+        h0[rows], c0[rows] = hh, cc
+    buf = roll.buffer(n)
+    buf[:, :hidden] = 0.0
+    c = torch.zeros(n, hidden, device=dev)
+    x_hat = torch.zeros(n, MASS_INDEX, device=dev)
+    out = torch.zeros(n, length, MASS_INDEX, device=dev)
+    mass = torch.zeros(n, device=dev)
+    last = batch.last.to(dev).repeat(nh)
+    for t in range(length):
+        use_true = _use_true(t, horizons, primed)
+        x_in = torch.where(use_true[:, None], true_x[:, t], x_hat)
+        buf[:, hidden:] = inputs[:, t]
+        buf[:, hidden : hidden + MASS_INDEX] = x_in
+        c = roll.lstm_step(buf, c)
+        noise = roll.noise(1, n, generator)
+        u, eps = (noise[0][0], noise[1][0]) if noise is not None else (None, None)
+        x_hat, m, _ = roll.predict(buf[:, :hidden], x_in, u, eps)
+        switch = primed - 1 == t  # free rows: from here on, the dream's own primed state
+        if bool(switch.any()):
+            buf[switch, :hidden], c[switch] = h0[switch], c0[switch]
+            x_hat[switch], m[switch] = x0[switch], m0[switch]
+        out[:, t] = x_hat
+        at_last = last == t
+        mass[at_last] = m[at_last]
+    return out, mass
 
 
 @torch.no_grad()
@@ -73,12 +147,13 @@ def rollouts(
 
     Returns {"pred": {h: list of [T, 6] arrays}, "mass": {h: [F] array}} where row t of a
     prediction array is the model's estimate of x_t (rows before `free_from` copy the truth)
-    and the mass is read at each filling's last step.
+    and the mass is read at each filling's last step. The rollouts are the dream's
+    (`Rollout`, float32), sampled at κ = `config.kappa`.
     """
     model.eval()
     device = model.head.weight.device
     norm = seqs.normalizer
-    coding = norm.obs_coding(model.config.residual, device)
+    roll = Rollout(model, norm, config.kappa)
     gen = torch.Generator(device=device).manual_seed(config.seed)
     preds: dict[str, list[np.ndarray]] = {h: [] for h in HORIZONS}
     masses: dict[str, list[np.ndarray]] = {h: [] for h in HORIZONS}
@@ -87,28 +162,8 @@ def rollouts(
     for s in tqdm(starts, desc="eval-wm", disable=not progress, unit="batch"):
         index = np.arange(s, min(s + config.batch_size, n))
         batch = seqs.batch(index).to(device)
-        b, length = batch.inputs.shape[:2]
-        nh = len(HORIZONS)
-        inputs = batch.inputs.repeat(nh, 1, 1)  # [H·B, L, 10], horizon-major
-        true_x = inputs[..., : len(OBSERVATIONS)].clone()
-        state = model.initial_state(nh * b, device)
-        x_hat = torch.zeros_like(true_x[:, 0])
-        out = torch.zeros_like(true_x)  # out[:, t] = prediction of x_{t+1}
-        mass = torch.zeros(nh * b, device=device)
-        last = batch.last.repeat(nh)
-        prime = torch.tensor([prime_length(int(seqs.lengths[i])) for i in index], device=device)
-        for t in range(length):
-            use_true = _use_true(t, length, prime)
-            step_in = inputs[:, t].clone()
-            if t > 0:
-                x_in = torch.where(use_true[:, None], true_x[:, t], x_hat)
-                step_in[:, : len(OBSERVATIONS)] = x_in
-            mixture, state = model.step(step_in, state)
-            y = sample(mixture, config.kappa, gen if config.kappa > 0 else None)
-            x_hat = coding.next_obs(step_in[:, :MASS_INDEX], y[:, :MASS_INDEX])
-            out[:, t] = x_hat
-            at_last = last == t
-            mass[at_last] = y[at_last, MASS_INDEX]
+        b = len(index)
+        out, mass = horizon_rollout(roll, batch, seqs.lengths[index], HORIZONS, gen)
         obs = norm.decode_obs(out).cpu().numpy()
         m = norm.decode_mass(mass).cpu().numpy()
         for k, h in enumerate(HORIZONS):
@@ -128,30 +183,24 @@ def free_running_errors(
 ) -> tuple[torch.Tensor, int]:
     """Squared errors of h = T rollouts (κ = 0) of fillings `index`, in normalised units.
 
-    The same rollout as `rollouts` at h = T (true observations up to WARMUP, then the model's
-    own), but only the sums: returns (per-signal sum of squared errors [6] float64, number of
-    scored steps). For the held-out free-running RMSE of the training log.
+    `rollouts`' h = T (`horizon_rollout`), but only the sums: returns (per-signal sum of
+    squared errors [6] float64, number of scored steps). For the held-out free-running RMSE
+    of the training log.
     """
     was_training = model.training
-    model.eval()
     device = model.head.weight.device
-    coding = seqs.normalizer.obs_coding(model.config.residual, device)
+    roll = Rollout(model, seqs.normalizer, 0.0)
     k = len(OBSERVATIONS)
     sq, count = torch.zeros(k, dtype=torch.float64, device=device), 0
     for s in range(0, len(index), batch_size):
-        batch = seqs.batch(index[s : s + batch_size]).to(device)
-        state = model.initial_state(batch.inputs.shape[0], device)
-        x_hat = batch.inputs[:, 0, :k]
-        for t in range(batch.inputs.shape[1]):
-            step_in = batch.inputs[:, t]
-            if t > WARMUP:
-                step_in = torch.cat([x_hat, step_in[:, k:]], 1)
-            mixture, state = model.step(step_in, state)
-            x_hat = coding.next_obs(step_in[:, :k], sample(mixture, 0.0)[:, :MASS_INDEX])
-            if t >= WARMUP:
-                err = (x_hat - batch.target_x[:, t]) * batch.mask[:, t, None]
-                sq += (err.double() ** 2).sum(0)
-                count += int(batch.mask[:, t].sum())
+        part = index[s : s + batch_size]
+        batch = seqs.batch(part).to(device)
+        out, _ = horizon_rollout(roll, batch, seqs.lengths[part], ("T",))
+        scored = batch.mask.clone()
+        scored[:, :WARMUP] = False
+        err = (out - batch.target_x) * scored[..., None]
+        sq += (err.double() ** 2).sum((0, 1))
+        count += int(scored.sum())
     model.train(was_training)
     return sq, count
 

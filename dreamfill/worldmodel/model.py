@@ -83,30 +83,61 @@ def marginal(mixture: Mixture, index: int | slice) -> Mixture:
     return Mixture(mixture.pi_logits, mixture.mu[..., index], mixture.log_sigma[..., index])
 
 
-def sample(
-    mixture: Mixture, kappa: float, generator: torch.Generator | None = None
+def sample_mixture(
+    mixture: Mixture, kappa: float, u: torch.Tensor | None, eps: torch.Tensor | None
 ) -> torch.Tensor:
-    """Draw y from the mixture at temperature κ (Ha & Schmidhuber's reference code).
+    """Draw y [..., K] from the mixture at temperature κ with given random numbers: the one
+    sampler of evaluation, training logs and dreams.
 
-    π logits are divided by κ and σ multiplied by √κ; κ = 0 returns the mean of the most
-    probable component. Shapes `[..., M]`… → `[..., K]`.
+    π logits are divided by κ and σ multiplied by √κ (Ha & Schmidhuber's reference code); κ = 0
+    returns the mean of the most probable component (u and eps unused). The component is
+    picked by inverse CDF from the uniforms u [..., 1] and the Gaussian drawn from the standard
+    normals eps [..., K], so the random numbers can be drawn up front (see `draw_noise`) and
+    the draw is plain tensor arithmetic.
     """
-    if kappa < 0:
-        raise ValueError(f"temperature kappa must be >= 0, got {kappa}")
     pi_logits, mu, log_sigma = mixture
     if kappa == 0:
         idx = pi_logits.argmax(-1)
     else:
-        probs = torch.softmax(pi_logits / kappa, dim=-1)
-        flat = probs.reshape(-1, probs.shape[-1])
-        idx = torch.multinomial(flat, 1, generator=generator).reshape(probs.shape[:-1])
+        assert u is not None and eps is not None, "kappa > 0 needs the random numbers u, eps"
+        cdf = torch.softmax(pi_logits / kappa, dim=-1).cumsum(-1)
+        idx = (u > cdf[..., :-1]).sum(-1)
     gather = idx[..., None, None].expand(*idx.shape, 1, mu.shape[-1])
     mean = mu.gather(-2, gather).squeeze(-2)
     if kappa == 0:
         return mean
     std = log_sigma.gather(-2, gather).squeeze(-2).exp() * math.sqrt(kappa)
-    noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
-    return mean + std * noise
+    return mean + std * eps
+
+
+def draw_noise(
+    shape: tuple[int, ...],
+    k: int,
+    generator: torch.Generator | None = None,
+    device: torch.device | str | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The random numbers `sample_mixture` takes for draws of shape `shape`: uniforms
+    [*shape, 1] first, then standard normals [*shape, k], from one generator."""
+    u = torch.rand(*shape, 1, generator=generator, device=device)
+    eps = torch.randn(*shape, k, generator=generator, device=device)
+    return u, eps
+
+
+def sample(
+    mixture: Mixture, kappa: float, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """Draw y from the mixture at temperature κ, the random numbers from `generator`.
+
+    `sample_mixture` with `draw_noise`'s numbers: the same generator state gives the same y
+    as a dream drawing its noise from it. Shapes `[..., M]`… → `[..., K]`.
+    """
+    if kappa < 0:
+        raise ValueError(f"temperature kappa must be >= 0, got {kappa}")
+    if kappa == 0:
+        return sample_mixture(mixture, 0.0, None, None)
+    mu = mixture.mu
+    u, eps = draw_noise(mu.shape[:-2], mu.shape[-1], generator, mu.device)
+    return sample_mixture(mixture, kappa, u.to(mu.dtype), eps.to(mu.dtype))
 
 
 class WorldModel(nn.Module):
@@ -150,48 +181,18 @@ class WorldModel(nn.Module):
     def step(self, inputs: torch.Tensor, state: State) -> tuple[Mixture, State]:
         """One tick with explicit state: inputs [B, 10], state (h, c) [1, B, H] each.
 
-        Uses the same LSTM weights as `forward`. Without autograd (dreams, evaluation) the four
-        gates come from one matrix multiply of [x, h] with [W_ih, W_hh] (cached until the
-        weights change) and activate in place: about 1.3–1.5× faster than the cell kernel.
+        PyTorch's own LSTM cell on the weights of `forward` (with or without autograd): the
+        reference the fast free-running step of `worldmodel.rollout` is tested against.
         """
-        h0, c0 = state[0][0], state[1][0]
-        if torch.is_grad_enabled():
-            h, c = torch._VF.lstm_cell(  # type: ignore[attr-defined]
-                inputs,
-                (h0, c0),
-                self.lstm.weight_ih_l0,
-                self.lstm.weight_hh_l0,
-                self.lstm.bias_ih_l0,
-                self.lstm.bias_hh_l0,
-            )
-            return self.mixture(h), (h.unsqueeze(0), c.unsqueeze(0))
-        w, b = self._fused_weights()
-        n = self.config.hidden_size
-        # Gate arithmetic and the state stay float32 even for bf16 weights: elementwise bf16 is
-        # slower on CPUs and the cell state would lose precision over a long filling.
-        gates = torch.addmm(b, torch.cat([inputs, h0], 1).to(w.dtype), w).float()
-        gates[:, : 2 * n].sigmoid_()  # input and forget gates (PyTorch's order: i, f, g, o)
-        gates[:, 3 * n :].sigmoid_()  # output gate
-        gates[:, 2 * n : 3 * n].tanh_()  # cell candidate
-        c = torch.addcmul(gates[:, n : 2 * n] * c0.float(), gates[:, :n], gates[:, 2 * n : 3 * n])
-        h = gates[:, 3 * n :] * torch.tanh(c)
-        return self.mixture(h.to(w.dtype)), (h.unsqueeze(0), c.unsqueeze(0))
-
-    def _fused_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """[W_ih, W_hh]ᵀ and b_ih + b_hh, rebuilt whenever a weight is changed or moved."""
-        params = (
+        h, c = torch._VF.lstm_cell(  # type: ignore[attr-defined]
+            inputs,
+            (state[0][0], state[1][0]),
             self.lstm.weight_ih_l0,
             self.lstm.weight_hh_l0,
             self.lstm.bias_ih_l0,
             self.lstm.bias_hh_l0,
         )
-        key = tuple((p.data_ptr(), p._version, p.dtype, p.device) for p in params)
-        cache = self.__dict__.get("_fused_cache")
-        if cache is None or cache[0] != key:
-            w_ih, w_hh, b_ih, b_hh = (p.detach() for p in params)
-            cache = (key, torch.cat([w_ih, w_hh], 1).T, b_ih + b_hh)
-            self.__dict__["_fused_cache"] = cache
-        return cache[1], cache[2]
+        return self.mixture(h), (h.unsqueeze(0), c.unsqueeze(0))
 
 
 def count_parameters(model: nn.Module) -> int:
