@@ -55,18 +55,39 @@ def register(app: typer.Typer) -> None:
         max_batches: int = typer.Option(
             None, help="stop after this many batches (resume later with --resume)"
         ),
+        ensemble: int = typer.Option(
+            None, help="train K members (seeds seed … seed+K−1, one split) into --out/member-k"
+        ),
+        bootstrap: bool = typer.Option(
+            None, "--bootstrap/--no-bootstrap", help="each member on a bootstrap resample"
+        ),
+        filter_: bool = typer.Option(
+            None,
+            "--filter/--no-filter",
+            help="the paper's filter (§5.1) before splitting (default: the preset's); "
+            "--no-filter trains on all fillings, stuck and light ones included",
+        ),
     ) -> None:
         """Train the world model (Adam, whole-filling BPTT, early stopping on the 5 % split).
 
-        Runs unchanged under `torchrun --nproc-per-node N` (DDP).
+        Runs unchanged under `torchrun --nproc-per-node N` (DDP). `--ensemble K` trains K
+        members into one directory that the dream reads as an ensemble.
         """
         from dreamfill.logs.fills import read_fills
-        from dreamfill.worldmodel.checkpoint import LAST, load_checkpoint
+        from dreamfill.worldmodel.checkpoint import (
+            ENSEMBLE,
+            LAST,
+            ensemble_members,
+            load_checkpoint,
+        )
         from dreamfill.worldmodel.presets import load_preset, preset_toml
-        from dreamfill.worldmodel.train import TrainConfig, train
+        from dreamfill.worldmodel.train import TrainConfig, train, train_ensemble
 
+        if ensemble is None and (out / ENSEMBLE).is_file():
+            ensemble = len(ensemble_members(out))
         if resume and preset is None:
-            saved = load_checkpoint(out / LAST)
+            first = ensemble_members(out)[0] if ensemble else out
+            saved = load_checkpoint(first / LAST)
             model_cfg = saved.config
             try:
                 train_cfg = TrainConfig(**saved.train_config)
@@ -78,17 +99,21 @@ def register(app: typer.Typer) -> None:
         else:
             preset_name = preset or "quick"
             model_cfg, train_cfg = load_preset(preset_name)
-        overrides = {"precision": precision, "seed": seed, "max_epochs": max_epochs}
+        overrides = {
+            "precision": precision,
+            "seed": seed,
+            "max_epochs": max_epochs,
+            "bootstrap": bootstrap,
+            "filter": filter_,
+        }
+        if resume and preset is None and ensemble:
+            overrides["seed"] = seed if seed is not None else train_cfg.split_seed
         train_cfg = dataclasses.replace(
             train_cfg, **{k: v for k, v in overrides.items() if v is not None}
         )
         fills = read_fills(data)
         rank0 = int(os.environ.get("RANK", "0")) == 0
-        result = train(
-            fills,
-            model_cfg,
-            train_cfg,
-            out,
+        common = dict(
             resume=resume,
             device=device,
             max_batches=max_batches,
@@ -96,6 +121,11 @@ def register(app: typer.Typer) -> None:
             log=typer.echo if rank0 else (lambda *_: None),
             extra={"preset": preset_name},
         )
+        if ensemble:
+            results = train_ensemble(fills, model_cfg, train_cfg, out, ensemble, **common)
+            result = results[-1]
+        else:
+            result = train(fills, model_cfg, train_cfg, out, **common)
         if rank0:
             (out / "preset.toml").write_text(preset_toml(model_cfg, train_cfg))
             state = "finished" if result.finished else "stopped (resume with --resume)"
@@ -103,7 +133,8 @@ def register(app: typer.Typer) -> None:
                 f"{state} after {result.epochs} epochs"
                 + (" (early stopping)" if result.stopped_early else "")
                 + f"; best held-out NLL {result.best_nll:.4f} nats per predicted value; "
-                f"{result.samples_per_s:,.0f} samples/s; model in {out / 'best'}"
+                f"{result.samples_per_s:,.0f} samples/s; model in "
+                + (f"{out} ({ensemble} members)" if ensemble else f"{out / 'best'}")
             )
 
     @app.command("eval-wm")

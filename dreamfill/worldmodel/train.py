@@ -87,6 +87,12 @@ class TrainConfig:
     """Apply the paper's filter (§5.1: < 15 s, > 6 000 kg) before splitting."""
     checkpoint_every: int = 0
     """Also save `last/` every this many batches (0: only at the end of each epoch)."""
+    split_seed: int = -1
+    """Seeds the train/held-out split instead of `seed` (−1: `seed`). Ensemble members share
+    it, so they share the split and the normaliser."""
+    bootstrap: bool = False
+    """Train on a bootstrap resample of the training fillings (drawn with replacement, seeded
+    by `seed`): the bootstrapped ensembles of PETS/MBPO."""
     input_noise: float = 0.0
     """Std (normalised units) of Gaussian noise added to the observation inputs x_t while
     training, never to the targets: against exposure bias, the model cannot copy x_t and must
@@ -321,7 +327,8 @@ def prepare_data(
     report = None
     if config.filter:
         fills, report = filter_fills(fills)
-    train_df, test_df = split_fills(fills, config.test_fraction, config.seed, config.split_by)
+    split_seed = config.seed if config.split_seed < 0 else config.split_seed
+    train_df, test_df = split_fills(fills, config.test_fraction, split_seed, config.split_by)
     normalizer = Normalizer.fit(train_df)
     info = {
         "data": fingerprint(fills),
@@ -449,13 +456,18 @@ def train(
             directory, model, normalizer, config, extra, training_state=state, overwrite=True
         )
 
+    pool = np.arange(len(train_seqs))  # the fillings batches draw from
+    if config.bootstrap:
+        pool = np.sort(
+            np.random.default_rng([config.seed, 0xB007]).integers(0, len(pool), len(pool))
+        )
     done_batches, samples, t_start = 0, 0, time.perf_counter()
     stopped_early = loop["bad_epochs"] >= config.patience
     finished = stopped_early or loop["epoch"] >= config.max_epochs
     model.train()
     while not finished:
         epoch = loop["epoch"]
-        batches = epoch_batches(len(train_seqs), config.batch_size, config.seed, epoch)
+        batches = [pool[b] for b in epoch_batches(len(pool), config.batch_size, config.seed, epoch)]
         if d.world > 1:  # every rank needs at least one filling of each batch
             batches = [b for b in batches if len(b) >= d.world]
         bar = tqdm(
@@ -548,6 +560,85 @@ def train(
     return TrainResult(
         out, loop["epoch"], loop["best_nll"], True, stopped_early, _rate(samples, t_start)
     )
+
+
+def train_ensemble(
+    fills: pl.DataFrame,
+    model_config: ModelConfig,
+    config: TrainConfig,
+    out: str | Path,
+    members: int,
+    *,
+    resume: bool = False,
+    log=print,
+    extra: dict | None = None,
+    **kwargs,
+) -> list[TrainResult]:
+    """Train `members` world models into one ensemble directory `out`.
+
+    Member k is an ordinary training run in `out/member-k` (its own best/, last/, resume and
+    checkpoint errors) with seed `config.seed + k`; all share the split (and so the
+    normaliser) of `config.seed`. With `config.bootstrap` each trains on its own bootstrap
+    resample. `out/ensemble.json` lists the members; `resume` continues every member where it
+    stopped (finished ones return at once). Members are trained one after another:
+    PyTorch's fused LSTM per member is faster on CPU than one batched module stepped in
+    Python (see the ensemble benchmark in the README).
+    """
+    import json
+
+    from dreamfill.worldmodel.checkpoint import ENSEMBLE, ensemble_members
+
+    if members < 1:
+        raise ConfigError(f"--ensemble must be >= 1 members, got {members}")
+    out = Path(out)
+    names = [f"member-{k}" for k in range(members)]
+    index = out / ENSEMBLE
+    if index.exists():
+        existing = [p.name for p in ensemble_members(out)]
+        if not resume:
+            raise CheckpointError(
+                f"{out}: already holds an ensemble; pass --resume to continue it or choose "
+                "another --out"
+            )
+        if existing != names:
+            raise CheckpointError(
+                f"{index}: lists members {existing}, but {members} were asked for; resume "
+                "with the same --ensemble"
+            )
+    elif resume:
+        raise CheckpointError(f"{index}: missing, nothing to resume")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        doc = {
+            "members": names,
+            "seeds": [config.seed + k for k in range(members)],
+            "split_seed": config.seed if config.split_seed < 0 else config.split_seed,
+            "bootstrap": config.bootstrap,
+        }
+        tmp = index.with_name(f".{index.name}.tmp")
+        tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        tmp.replace(index)
+    split_seed = config.seed if config.split_seed < 0 else config.split_seed
+    results = []
+    for k, name in enumerate(names):
+        member_cfg = dataclasses.replace(config, seed=config.seed + k, split_seed=split_seed)
+        member_dir = out / name
+        log(f"ensemble member {k + 1}/{members} (seed {member_cfg.seed}) → {member_dir}")
+        again = resume and (member_dir / LAST).exists()
+        result = train(
+            fills,
+            model_config,
+            member_cfg,
+            member_dir,
+            resume=again,
+            log=log,
+            extra={**(extra or {}), "ensemble_member": k},
+            **kwargs,
+        )
+        results.append(result)
+        if not result.finished:  # stopped by max_batches: resume continues here
+            break
+    return results
 
 
 def _rate(samples: int, t_start: float) -> float:

@@ -1,0 +1,181 @@
+"""Ensembles: `train-wm --ensemble K`, the ensemble dream, its disagreement and the guards."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from test_dream import ramp_model, random_model
+from test_dream import synthetic_fills as dream_fills
+from test_worldmodel_data import synthetic_fills
+
+from dreamfill.dataset import Normalizer
+from dreamfill.dream import BatchedDreamEnv, DreamEnv, Guard
+from dreamfill.errors import CheckpointError, ConfigError
+from dreamfill.worldmodel import ModelConfig, load_checkpoint, load_ensemble
+from dreamfill.worldmodel.train import TrainConfig, train_ensemble
+
+TINY = ModelConfig(hidden_size=8, n_mixtures=2)
+CFG = TrainConfig(batch_size=8, lr=3e-3, max_epochs=2, patience=5, test_fraction=0.1, seed=7)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def fills():
+    return synthetic_fills(24, seed=5)
+
+
+def _ens(fills, out, k=3, config=CFG, **kw):
+    return train_ensemble(fills, TINY, config, out, k, progress=False, log=lambda *_: None, **kw)
+
+
+def _weights(path):
+    return torch.load(path / "weights.pt", weights_only=True)
+
+
+def test_ensemble_members_share_the_split_and_differ(fills, tmp_path):
+    results = _ens(fills, tmp_path / "ens")
+    assert [r.finished for r in results] == [True] * 3
+    index = json.loads((tmp_path / "ens" / "ensemble.json").read_text())
+    assert index["members"] == ["member-0", "member-1", "member-2"] and index["seeds"] == [7, 8, 9]
+    ckpts = load_ensemble(tmp_path / "ens")
+    assert len(ckpts) == 3
+    splits = [c.meta["split"]["test_fill_ids"] for c in ckpts]
+    assert splits[0] == splits[1] == splits[2]
+    assert ckpts[0].normalizer == ckpts[2].normalizer
+    assert [c.train_config["seed"] for c in ckpts] == [7, 8, 9]
+    w = [c.model.head.weight for c in ckpts]
+    assert not torch.equal(w[0], w[1]) and not torch.equal(w[1], w[2])
+    # a plain load reads the first member; a dream reads all three
+    assert torch.equal(load_checkpoint(tmp_path / "ens").model.head.weight, w[0])
+    env = DreamEnv(tmp_path / "ens", fills, kappa=0.0, seed=0, device="cpu")
+    assert env.dreamer.n_members == 3
+    with pytest.raises(CheckpointError, match="already holds an ensemble"):
+        _ens(fills, tmp_path / "ens")
+
+
+def test_bootstrap_members_see_other_fillings(fills, tmp_path):
+    boot = dataclasses.replace(CFG, max_epochs=1, bootstrap=True)
+    _ens(fills, tmp_path / "boot", k=2, config=boot)
+    _ens(fills, tmp_path / "plain", k=2, config=dataclasses.replace(CFG, max_epochs=1))
+    a = _weights(tmp_path / "boot" / "member-0" / "last")
+    b = _weights(tmp_path / "plain" / "member-0" / "last")
+    assert not all(torch.equal(a[k], b[k]) for k in a)  # same seed, other fillings
+
+
+def test_ensemble_resume_ends_with_the_same_weights(fills, tmp_path):
+    _ens(fills, tmp_path / "full", k=2)
+    part = _ens(fills, tmp_path / "part", k=2, max_batches=4)  # stops inside member 0
+    assert not part[-1].finished and len(part) == 1
+    with pytest.raises(CheckpointError, match="same --ensemble"):
+        _ens(fills, tmp_path / "part", k=3, resume=True)
+    done = _ens(fills, tmp_path / "part", k=2, resume=True)
+    assert all(r.finished for r in done)
+    for member in ("member-0", "member-1"):
+        a = _weights(tmp_path / "full" / member / "last")
+        b = _weights(tmp_path / "part" / member / "last")
+        assert all(torch.equal(a[k], b[k]) for k in a), member
+
+
+# --- the ensemble dream ----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def dfills():
+    return dream_fills()
+
+
+@pytest.fixture(scope="module")
+def norm(dfills):
+    return Normalizer.fit(dfills)
+
+
+def test_identical_members_do_not_disagree_and_follow_one_model(dfills, norm):
+    one = random_model(hidden=8, seed=3)
+    same = [random_model(hidden=8, seed=3) for _ in range(3)]
+    single = DreamEnv(one, dfills, kappa=0.0, normalizer=norm, seed=1)
+    ens = DreamEnv(same, dfills, kappa=0.0, normalizer=norm, seed=1)
+    z1, _ = single.reset(options={"fill_id": 103})
+    z3, info = ens.reset(options={"fill_id": 103})
+    assert np.allclose(z1, z3, atol=1e-6) and info["disagreement_m"] == 0.0
+    for _ in range(4):
+        a = np.array([0.4, 0.1, 0.6])
+        z1, r1, *_ = single.step(a)
+        z3, r3, _, _, info = ens.step(a)
+        assert np.allclose(z1, z3, atol=1e-5)
+        assert info["disagreement_x"] < 1e-6 and info["disagreement_m"] < 1e-6
+
+
+def test_different_members_disagree_and_each_dream_follows_its_member(dfills, norm):
+    members = [random_model(hidden=8, seed=s) for s in (1, 2, 3)]
+    vec = BatchedDreamEnv(12, members, dfills, kappa=0.0, normalizer=norm, seed=0)
+    obs = vec.reset()
+    chosen = vec._members.copy()
+    assert len(set(chosen.tolist())) > 1  # drawn per dream
+    vec.step_async(np.tile([0.5, 0.0, 0.5], (12, 1)))
+    obs, _, _, infos = vec.step_wait()
+    d = np.array([i["disagreement_x"] for i in infos])
+    assert (d > 1e-3).all() and all(i["member"] == m for i, m in zip(infos, chosen, strict=True))
+    # the dream that follows member j is member j's own dream
+    j = int(chosen[0])
+    alone = BatchedDreamEnv(12, members[j], dfills, kappa=0.0, normalizer=norm, seed=0)
+    alone.reset()
+    alone.step_async(np.tile([0.5, 0.0, 0.5], (12, 1)))
+    obs_alone, *_ = alone.step_wait()
+    assert np.allclose(obs[0], obs_alone[0], atol=1e-5)
+
+
+def test_penalty_and_terminate_guards(dfills, norm):
+    """penalty: reward − λ·max(dx, dm) every step; terminate: reward 0 and the end where the
+    disagreement passes the threshold."""
+    g = Guard("penalty", lam=2.0)
+    r, t, tr, h = g.apply(
+        np.array([0.0, 0.8]),
+        np.array([False, True]),
+        np.array([False, False]),
+        np.array([0.1, 0.3]),
+    )
+    assert np.allclose(r, [-0.2, 0.2]) and t.tolist() == [False, True] and not h.any()
+    g = Guard("terminate", threshold=0.2)
+    r, t, tr, h = g.apply(
+        np.array([0.0, 0.8, 0.5]),
+        np.array([False, True, False]),
+        np.array([True, False, False]),
+        np.array([0.3, 0.5, 0.1]),
+    )
+    assert r.tolist() == [0.0, 0.0, 0.5] and t.tolist() == [True, True, False]
+    assert tr.tolist() == [False, False, False] and h.tolist() == [True, True, False]
+    with pytest.raises(ConfigError, match="guard"):
+        Guard("halt")
+    # in the envs: two ramp models that disagree on the mass
+    a, b = ramp_model(norm), ramp_model(norm)
+    with torch.no_grad():
+        b.head.bias[2 + 7 - 1] += 1.0  # member 1's mass mean of component 0 one std higher
+        b.head.bias[2 + 7 + 7 - 1] += 1.0
+    plain = DreamEnv([a, b], dfills, kappa=0.0, normalizer=norm, seed=0)
+    pen = DreamEnv(
+        [a, b], dfills, kappa=0.0, normalizer=norm, seed=0, guard="penalty", guard_lambda=0.5
+    )
+    halt = DreamEnv(
+        [a, b], dfills, kappa=0.0, normalizer=norm, seed=0, guard="terminate", guard_threshold=0.4
+    )
+    for env in (plain, pen, halt):
+        env.reset(options={"fill_id": 104})
+    act = np.array([0.2, 0.0, 1.0])
+    _, r0, t0, _, i0 = plain.step(act)
+    _, r1, t1, _, i1 = pen.step(act)
+    _, r2, t2, _, i2 = halt.step(act)
+    assert i0["disagreement_m"] == pytest.approx(0.5, abs=1e-4)
+    assert not t0 and r0 == 0.0
+    assert r1 == pytest.approx(r0 - 0.5 * 0.5, abs=1e-4) and not t1
+    assert t2 and r2 == 0.0 and i2["halted"] and not i0["halted"]
