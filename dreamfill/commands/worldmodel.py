@@ -150,8 +150,18 @@ def register(app: typer.Typer) -> None:
         ),
         device: str = typer.Option("cpu", help="cpu, cuda or cuda:N"),
         overwrite: bool = typer.Option(False, help="replace an existing metrics.json"),
+        counterfactual: bool = typer.Option(
+            False,
+            help="also run command programs in the field and in the dream from the same "
+            "primed pile states (counterfactual fidelity; counterfactual.png)",
+        ),
+        programs: int = typer.Option(200, help="--counterfactual: command programs"),
+        states: int = typer.Option(4, help="--counterfactual: pile states per program"),
     ) -> None:
-        """Evaluate at horizons 1, 10, T (§6.1): RMSE per signal, final-mass MAPE, figures."""
+        """Evaluate at horizons 1, 10, T (§6.1) and h = dream: RMSE per signal, final-mass
+        MAPE, figures; with --counterfactual, the dream against the field under command
+        programs (Spearman of mass and loading time, filled/stuck disagreement, command
+        response)."""
         import polars as pl
         import torch
 
@@ -208,6 +218,25 @@ def register(app: typer.Typer) -> None:
             position = int(hits[0])
         plot_horizons(seqs, result, position, out / "horizons.png")
         plot_mass(m, out / "mass.png")
-        _write_json_atomic(metrics_path, m)
         typer.echo(format_metrics(m))
+        if counterfactual:
+            # The dream and the field composed here (a command): the world model stage does
+            # not import the dream.
+            from dreamfill.dream.fidelity import (
+                CounterfactualConfig,
+                format_counterfactual,
+                plot_counterfactual,
+            )
+            from dreamfill.dream.fidelity import counterfactual as run_counterfactual
+            from dreamfill.worldmodel.checkpoint import load_ensemble
+
+            members = load_ensemble(model, map_location=dev)
+            cf_config = CounterfactualConfig(n_programs=programs, n_states=states, seed=seed)
+            cf, raw = run_counterfactual(
+                [c.model for c in members], members[0].normalizer, cf_config
+            )
+            m["counterfactual"] = cf
+            plot_counterfactual(raw, cf, out / "counterfactual.png")
+            typer.echo(format_counterfactual(cf))
+        _write_json_atomic(metrics_path, m)
         typer.echo(f"wrote {metrics_path}, {out / 'horizons.png'}, {out / 'mass.png'}")
