@@ -461,8 +461,8 @@ def test_compiled_dream_equals_eager(fills, norm, residual):
         out.append(np.stack(obs))
     assert np.abs(out[0] - out[1]).max() < 1e-5
     # The fused C++ cell itself, float32 and bfloat16 gates, against the eager equations.
-    from dreamfill.worldmodel.rollout import lstm_gates
     from dreamfill.dream.kernels import fused_lstm_cell
+    from dreamfill.worldmodel.rollout import lstm_gates
 
     gen = torch.Generator().manual_seed(0)
     gates, c = 3 * torch.randn(64, 4 * 32, generator=gen), 3 * torch.randn(64, 32, generator=gen)

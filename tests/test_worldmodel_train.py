@@ -263,3 +263,27 @@ def test_a_killed_run_resumes_to_the_same_weights(fills, tmp_path):
     a, b = _weights(run / "last"), _weights(tmp_path / "whole" / "last")
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert not list(tmp_path.glob("killed/.*.tmp-*"))
+
+
+def test_multi_step_loss_trains_on_free_runs_and_resumes_exactly(fills, tmp_path):
+    """The K-step free-running loss changes the weights and resumes to the same bits."""
+    from dreamfill.dataset import Normalizer, ObsCoding, Sequences
+    from dreamfill.worldmodel.train import multi_step_nll
+
+    ms = dataclasses.replace(CFG, max_epochs=2, multi_step=8)
+    _run(fills, tmp_path / "tf", config=dataclasses.replace(CFG, max_epochs=2))
+    _run(fills, tmp_path / "ms", config=ms)
+    _run(fills, tmp_path / "part", config=ms, max_batches=3)
+    _run(fills, tmp_path / "part", config=ms, resume=True)
+    a, b = _weights(tmp_path / "ms" / "last"), _weights(tmp_path / "part" / "last")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    tf = _weights(tmp_path / "tf" / "last")
+    assert not all(torch.equal(a[k], tf[k]) for k in a)
+    # the loss itself: finite, counts K·6 values per filling long enough
+    seqs = Sequences(fills, Normalizer.fit(fills))
+    batch = seqs.batch(list(range(8)))
+    model = load_checkpoint(tmp_path / "ms" / "last").model
+    nll, values = multi_step_nll(model, batch, ObsCoding(None), 8, seed=0)
+    assert values == 8 * 8 * 6 and torch.isfinite(nll)
+    with pytest.raises(ConfigError, match="multi_step"):
+        TrainConfig(multi_step=-1)

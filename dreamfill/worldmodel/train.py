@@ -23,6 +23,7 @@ import numpy as np
 import polars as pl
 import torch
 import torch.distributed as dist
+from torch.nn.utils.rnn import pack_padded_sequence
 from tqdm import tqdm
 
 from dreamfill.dataset import (
@@ -37,7 +38,7 @@ from dreamfill.dataset import (
     split_fills,
 )
 from dreamfill.errors import CheckpointError, ConfigError, UserError
-from dreamfill.signals import OBSERVATIONS
+from dreamfill.signals import OBSERVATIONS, prime_length
 from dreamfill.worldmodel.checkpoint import (
     BEST,
     LAST,
@@ -55,6 +56,7 @@ from dreamfill.worldmodel.model import (
     marginal,
     mixture_log_prob,
 )
+from dreamfill.worldmodel.rollout import mixture_mean
 
 PRECISIONS = ("float32", "bf16")
 
@@ -93,6 +95,14 @@ class TrainConfig:
     bootstrap: bool = False
     """Train on a bootstrap resample of the training fillings (drawn with replacement, seeded
     by `seed`): the bootstrapped ensembles of PETS/MBPO."""
+    multi_step: int = 0
+    """Free-running steps K of the multi-step loss (0: off, the paper's teacher forcing). From
+    one random point of every filling after its priming share, the model runs K steps on its
+    own mixture means (differentiable: no sampling, unlike the scheduled sampling that was
+    tried and removed) with the recorded commands, and the NLL of the true x over those steps
+    is added to the loss. The state at the start point comes from teacher forcing (detached)."""
+    multi_step_weight: float = 1.0
+    """Weight of the multi-step NLL (per predicted value) against the teacher-forced one."""
     input_noise: float = 0.0
     """Std (normalised units) of Gaussian noise added to the observation inputs x_t while
     training, never to the targets: against exposure bias, the model cannot copy x_t and must
@@ -113,6 +123,8 @@ class TrainConfig:
             "precision": self.precision in PRECISIONS,
             "checkpoint_every": self.checkpoint_every >= 0,
             "input_noise": self.input_noise >= 0,
+            "multi_step": self.multi_step >= 0,
+            "multi_step_weight": self.multi_step_weight >= 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -152,6 +164,45 @@ def sequence_nll(
     nll_m = -mixture_log_prob(*last, batch.target_m.unsqueeze(-1)).sum()
     values = len(OBSERVATIONS) * int(batch.mask.sum()) + int(batch.last.shape[0])
     return nll_x, nll_m, values
+
+
+def multi_step_nll(
+    model: WorldModel, batch: Batch, coding: ObsCoding, steps: int, seed: int
+) -> tuple[torch.Tensor, int]:
+    """Summed NLL of x over `steps` free-running steps from one random start per filling.
+
+    The start t0 of each filling is drawn (seeded) in [prime_length, last − steps]; the state
+    after reading the true inputs up to t0 comes from the LSTM (detached), then the model's
+    own mixture mean is fed back with the recorded commands and time. Returns (NLL sum,
+    number of predicted x values); fillings shorter than the priming plus `steps` are left out.
+    """
+    n_steps = batch.mask.sum(1).cpu().numpy()  # model steps per filling (T − 1)
+    lo = np.array([prime_length(int(n) + 1) for n in n_steps])
+    hi = n_steps - steps
+    ok = np.flatnonzero(hi >= lo)
+    if ok.size == 0:
+        return batch.inputs.new_zeros(()), 0
+    rng = np.random.default_rng(seed)
+    t0 = rng.integers(lo[ok], hi[ok] + 1)
+    rows = torch.from_numpy(ok).to(batch.inputs.device)
+    inputs = batch.inputs[rows]
+    with torch.no_grad():
+        packed = pack_padded_sequence(
+            inputs, torch.from_numpy(t0), batch_first=True, enforce_sorted=False
+        )
+        _, state = model.lstm(packed)
+    t0_t = torch.from_numpy(t0).to(inputs.device)
+    idx = torch.arange(len(ok), device=inputs.device)
+    x = inputs[idx, t0_t, :MASS_INDEX]  # the true x at the start
+    nll = inputs.new_zeros(())
+    for j in range(steps):
+        step_in = torch.cat([x, inputs[idx, t0_t + j, MASS_INDEX:]], 1)
+        mix, state = model.step(step_in, state)
+        mix_x = marginal(Mixture(*(v.float() for v in mix)), slice(0, MASS_INDEX))
+        target = coding.target(x, batch.target_x[rows][idx, t0_t + j])
+        nll = nll - (mixture_log_prob(*mix_x, target) - coding.log_det()).sum()
+        x = coding.next_obs(x, mixture_mean(mix_x))
+    return nll, len(ok) * steps * MASS_INDEX
 
 
 def corrupt_observations(inputs: torch.Tensor, std: float, seed: int) -> torch.Tensor:
@@ -489,6 +540,9 @@ def train(
             with autocast(config.precision, dev):
                 mixture, _ = ddp_model(inputs)
             nll_x, nll_m, values = sequence_nll(mixture, batch, coding)
+            if config.multi_step:
+                seed = (config.seed * 1_000_003 + loop["step"]) * 1_013 + d.rank
+                ms_nll, ms_values = multi_step_nll(model, batch, coding, config.multi_step, seed)
             g_nll_x, g_nll_m, g_values, g_steps = _all_sum(
                 [nll_x.item(), nll_m.item(), values, float(batch.mask.sum())], d, dev
             )
@@ -502,6 +556,9 @@ def train(
                 )
             # Normalised by the global count; DDP averages over ranks, hence × world.
             loss = (nll_x + config.mass_weight * nll_m) * (d.world / g_values)
+            if config.multi_step and ms_values:
+                # per predicted value of this rank's free runs (DDP averages the ranks)
+                loss = loss + config.multi_step_weight * ms_nll / ms_values
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
