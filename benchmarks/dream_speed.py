@@ -236,6 +236,13 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=1.5, help="length of one timed run")
     p.add_argument("--agreement-dreams", type=int, default=1000, help="0 to skip the check")
     p.add_argument("--agreement-seeds", type=int, default=4, help="seed sets of those dreams")
+    p.add_argument(
+        "--members",
+        default="",
+        help="ensemble sizes K to time (e.g. 1,3,5; float32 eager at --sizes; members are "
+        "copies of the model with re-drawn weights); empty: skip",
+    )
+    p.add_argument("--only-members", action="store_true", help="time the ensembles only")
     args = p.parse_args()
     if args.agreement_seeds < 1:
         raise SystemExit(f"--agreement-seeds must be >= 1, got {args.agreement_seeds}")
@@ -277,6 +284,13 @@ def main() -> None:
         f"bfloat16 {result['matmul_gflops_bf16']:.0f} GFLOP/s"
     )
 
+    if args.members:
+        result["ensemble"] = ensemble_rates(
+            base, model, [int(k) for k in args.members.split(",")], sizes, args
+        )
+        if args.only_members:
+            finish(args, result)
+            return
     result["single_env"] = single_rate(base, args.trials, args.seconds)
     print(f"single DreamEnv loop: {result['single_env']:.0f} agent steps/s")
     result["reference_lstm_cell"] = {
@@ -340,6 +354,10 @@ def main() -> None:
             dm = r16["mean_final_mass_kg"] / r32["mean_final_mass_kg"] - 1
             dl = r16["mean_episode_steps"] / r32["mean_episode_steps"] - 1
             print(f"  seed set {k}: mass {dm:+.2%}, length {dl:+.2%}")
+    finish(args, result)
+
+
+def finish(args, result: dict) -> None:
     if args.json is not None:
         write_json(
             args.json,
@@ -349,6 +367,30 @@ def main() -> None:
             },
         )
         print(f"wrote {args.json}")
+
+
+def ensemble_rates(base: dict, model: WorldModel, ks: list[int], sizes: list[int], args) -> dict:
+    """Agent steps/s of ensemble dreams of K members (float32 eager), and per member."""
+    normalizer = base.get("normalizer") or base["model"].normalizer
+    table: dict = {}
+    for k in ks:
+        members = [model]
+        for j in range(1, k):
+            other = WorldModel(model.config).eval()
+            torch.manual_seed(100 + j)
+            other.load_state_dict(
+                {n: v + 0.01 * torch.randn_like(v) for n, v in model.state_dict().items()}
+            )
+            members.append(other)
+        kwargs = base | {"model": members if k > 1 else model, "normalizer": normalizer}
+        for n in sizes:
+            rate, _ = batched_rate(kwargs | {"precision": "float32"}, n, args.trials, args.seconds)
+            table[f"K={k},N={n}"] = {"agent_steps_per_s": rate, "per_member": rate * k}
+            print(
+                f"ensemble K={k} N={n:5d}: {rate:8.0f} agent steps/s "
+                f"({rate * k:8.0f} member-steps/s)"
+            )
+    return table
 
 
 if __name__ == "__main__":
