@@ -11,6 +11,7 @@ import torch
 from test_dream import ramp_model, random_model
 from test_dream import synthetic_fills as dream_fills
 from test_worldmodel_data import synthetic_fills
+from test_worldmodel_train import _one_thread  # noqa: F401  (autouse: one torch thread)
 
 from dreamfill.dataset import Normalizer
 from dreamfill.dream import BatchedDreamEnv, DreamEnv, Guard
@@ -20,14 +21,6 @@ from dreamfill.worldmodel.train import TrainConfig, train_ensemble
 
 TINY = ModelConfig(hidden_size=8, n_mixtures=2)
 CFG = TrainConfig(batch_size=8, lr=3e-3, max_epochs=2, patience=5, test_fraction=0.1, seed=7)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
@@ -179,3 +172,27 @@ def test_penalty_and_terminate_guards(dfills, norm):
     assert not t0 and r0 == 0.0
     assert r1 == pytest.approx(r0 - 0.5 * 0.5, abs=1e-4) and not t1
     assert t2 and r2 == 0.0 and i2["halted"] and not i0["halted"]
+
+
+@pytest.mark.slow
+def test_cli_trains_and_resumes_an_ensemble(fills, tmp_path):
+    from test_worldmodel_train import _cli, _env
+
+    from dreamfill.logs.fills import write_fills
+
+    data = write_fills(fills, tmp_path / "fills.parquet")
+    preset = tmp_path / "tiny.toml"
+    preset.write_text("[model]\nhidden_size = 8\n[train]\nbatch_size = 8\nmax_epochs = 1\n")
+    run = tmp_path / "ens"
+    args = ["train-wm", "--data", str(data), "--out", str(run), "--ensemble", "2"]
+    out = _cli(*args, "--preset", str(preset), "--seed", "3", env=_env())
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "(2 members)" in out.stdout
+    assert [c.train_config["seed"] for c in load_ensemble(run)] == [3, 4]
+    again = _cli(*args[:-2], "--resume", "--max-epochs", "2", env=_env())  # K from the dir
+    assert again.returncode == 0, again.stderr[-3000:]
+    lasts = [load_checkpoint(run / f"member-{k}" / "last") for k in range(2)]
+    assert [c.meta["loop"]["epoch"] for c in lasts] == [2, 2]
+    assert [c.train_config["seed"] for c in load_ensemble(run)] == [3, 4]
+    twice = _cli(*args, "--preset", str(preset), env=_env())
+    assert twice.returncode == 2 and "already holds an ensemble" in twice.stderr

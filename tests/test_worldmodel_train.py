@@ -85,16 +85,22 @@ def test_resume_after_a_stop_ends_with_the_same_weights(fills, tmp_path):
         )
 
 
-def test_input_noise_changes_training_and_resumes_exactly(fills, tmp_path):
-    noisy = dataclasses.replace(CFG, max_epochs=2, input_noise=0.1)
+def _changes_training_and_resumes_exactly(fills, tmp_path, **option):
+    """A training option (2 epochs) gives other weights than the plain run, and a run stopped
+    after 3 batches and resumed ends on the same bits as an uninterrupted one."""
+    config = dataclasses.replace(CFG, max_epochs=2, **option)
     _run(fills, tmp_path / "clean", config=dataclasses.replace(CFG, max_epochs=2))
-    _run(fills, tmp_path / "full", config=noisy)
-    _run(fills, tmp_path / "part", config=noisy, max_batches=3)
-    _run(fills, tmp_path / "part", config=noisy, resume=True)
+    _run(fills, tmp_path / "full", config=config)
+    _run(fills, tmp_path / "part", config=config, max_batches=3)
+    _run(fills, tmp_path / "part", config=config, resume=True)
     a, b = _weights(tmp_path / "full" / "last"), _weights(tmp_path / "part" / "last")
     assert all(torch.equal(a[k], b[k]) for k in a)
     clean = _weights(tmp_path / "clean" / "last")
     assert not all(torch.equal(a[k], clean[k]) for k in a)
+
+
+def test_input_noise_changes_training_and_resumes_exactly(fills, tmp_path):
+    _changes_training_and_resumes_exactly(fills, tmp_path, input_noise=0.1)
     with pytest.raises(ConfigError, match="input_noise"):
         TrainConfig(input_noise=-0.1)
 
@@ -270,19 +276,11 @@ def test_multi_step_loss_trains_on_free_runs_and_resumes_exactly(fills, tmp_path
     from dreamfill.dataset import Normalizer, ObsCoding, Sequences
     from dreamfill.worldmodel.train import multi_step_nll
 
-    ms = dataclasses.replace(CFG, max_epochs=2, multi_step=8)
-    _run(fills, tmp_path / "tf", config=dataclasses.replace(CFG, max_epochs=2))
-    _run(fills, tmp_path / "ms", config=ms)
-    _run(fills, tmp_path / "part", config=ms, max_batches=3)
-    _run(fills, tmp_path / "part", config=ms, resume=True)
-    a, b = _weights(tmp_path / "ms" / "last"), _weights(tmp_path / "part" / "last")
-    assert all(torch.equal(a[k], b[k]) for k in a)
-    tf = _weights(tmp_path / "tf" / "last")
-    assert not all(torch.equal(a[k], tf[k]) for k in a)
+    _changes_training_and_resumes_exactly(fills, tmp_path, multi_step=8)
     # the loss itself: finite, counts K·6 values per filling long enough
     seqs = Sequences(fills, Normalizer.fit(fills))
     batch = seqs.batch(list(range(8)))
-    model = load_checkpoint(tmp_path / "ms" / "last").model
+    model = load_checkpoint(tmp_path / "full" / "last").model
     nll, values = multi_step_nll(model, batch, ObsCoding(None), 8, seed=0)
     assert values == 8 * 8 * 6 and torch.isfinite(nll)
     with pytest.raises(ConfigError, match="multi_step"):

@@ -353,6 +353,9 @@ def compare(field: dict, dream: dict, families: list[str]) -> dict:
             "unit": unit,
             "field_mean": float(f.mean()),
             "dream_mean": float(d.mean()),
+            # spread across programs: a dream that answers every program alike has ~0
+            "field_std": float(f.std()),
+            "dream_std": float(d.std()),
             "per_family_spearman": {
                 name: spearman(d[fam == name], f[fam == name]) for name in FAMILIES
             },
@@ -448,7 +451,8 @@ def format_counterfactual(m: dict) -> str:
         v = m[key]
         lines.append(
             f"  {key}: Spearman {v['spearman']:.3f}, MAE {v['mae']:.3g} {v['unit']} "
-            f"(field mean {v['field_mean']:.4g}, dream mean {v['dream_mean']:.4g})"
+            f"(field mean {v['field_mean']:.4g} ± {v['field_std']:.3g}, dream mean "
+            f"{v['dream_mean']:.4g} ± {v['dream_std']:.3g} across programs)"
         )
     f = m["filled"]
     lines.append(
