@@ -107,7 +107,7 @@ def register(app: typer.Typer) -> None:
             "filter": filter_,
         }
         if resume and preset is None and ensemble:
-            overrides["seed"] = seed if seed is not None else train_cfg.split_seed
+            overrides["seed"] = seed if seed is not None else train_cfg.split_seed_used
         train_cfg = dataclasses.replace(
             train_cfg, **{k: v for k, v in overrides.items() if v is not None}
         )

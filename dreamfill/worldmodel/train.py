@@ -134,6 +134,11 @@ class TrainConfig:
                 f"(0, 1), split_by in {SPLIT_BY}, precision in {PRECISIONS}, input_noise >= 0)"
             )
 
+    @property
+    def split_seed_used(self) -> int:
+        """The seed of the train/held-out split: `split_seed`, or `seed` when it is −1."""
+        return self.seed if self.split_seed < 0 else self.split_seed
+
 
 class TrainingDiverged(UserError):
     """The loss became NaN or inf; the last good checkpoint is kept."""
@@ -378,8 +383,9 @@ def prepare_data(
     report = None
     if config.filter:
         fills, report = filter_fills(fills)
-    split_seed = config.seed if config.split_seed < 0 else config.split_seed
-    train_df, test_df = split_fills(fills, config.test_fraction, split_seed, config.split_by)
+    train_df, test_df = split_fills(
+        fills, config.test_fraction, config.split_seed_used, config.split_by
+    )
     normalizer = Normalizer.fit(train_df)
     info = {
         "data": fingerprint(fills),
@@ -434,7 +440,8 @@ def train(
     test_seqs = Sequences(test_df, normalizer, keep_raw=False)
     if d.main:
         log(
-            f"split by {config.split_by} (seed {config.seed}): {len(train_seqs)} training, "
+            f"split by {config.split_by} (seed {config.split_seed_used}): "
+            f"{len(train_seqs)} training, "
             f"{len(test_seqs)} held-out fillings; {train_seqs.n_steps} training steps"
         )
     if d.world > 1 and config.batch_size < d.world:
@@ -669,13 +676,13 @@ def train_ensemble(
         doc = {
             "members": names,
             "seeds": [config.seed + k for k in range(members)],
-            "split_seed": config.seed if config.split_seed < 0 else config.split_seed,
+            "split_seed": config.split_seed_used,
             "bootstrap": config.bootstrap,
         }
         tmp = index.with_name(f".{index.name}.tmp")
         tmp.write_text(json.dumps(doc, indent=2) + "\n")
         tmp.replace(index)
-    split_seed = config.seed if config.split_seed < 0 else config.split_seed
+    split_seed = config.split_seed_used
     results = []
     for k, name in enumerate(names):
         member_cfg = dataclasses.replace(config, seed=config.seed + k, split_seed=split_seed)
