@@ -130,6 +130,17 @@ def test_bf16_trains_where_supported(fills, tmp_path):
 def test_presets_and_toml(tmp_path):
     model, config = load_preset("paper")
     assert (model.hidden_size, model.n_mixtures) == (512, 3)
+    # the paper preset stays the paper (Eq. 10: mass weight 1, the §5.1 filter on, teacher
+    # forcing); dreamfill is the paper's architecture trained on all fillings
+    assert (config.mass_weight, config.filter, config.multi_step, config.input_noise) == (
+        1.0,
+        True,
+        0,
+        0.0,
+    )
+    ours, ours_cfg = load_preset("dreamfill")
+    assert ours == model and not ours_cfg.filter
+    assert dataclasses.replace(ours_cfg, filter=True) == config
     path = tmp_path / "p.toml"
     path.write_text('base = "quick"\n[model]\nhidden_size = 24\n[train]\nlr = 0.01\n')
     model, config = load_preset(path)

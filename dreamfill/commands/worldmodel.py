@@ -201,7 +201,11 @@ def register(app: typer.Typer) -> None:
         with torch.inference_mode():
             result = rollouts(ckpt.model, seqs, config)
         preset = ckpt.meta.get("preset")
-        target = {"paper": TARGET_MAPE_PAPER, "quick": TARGET_MAPE_QUICK}.get(preset)
+        target = {
+            "paper": TARGET_MAPE_PAPER,
+            "dreamfill": TARGET_MAPE_PAPER,
+            "quick": TARGET_MAPE_QUICK,
+        }.get(preset)
         m = metrics(seqs, result, target)
         m["model"] = str(ckpt.directory)
         m["data"] = str(data)

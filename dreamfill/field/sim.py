@@ -383,9 +383,17 @@ class Field:
         crossed = (self.v_g > 0.0) & (v_new < 0.0)
         v_new = np.where(crossed, 0.0, v_new)
         x_new = self.x_m + v_new * DT
-        blocked = h_flat[self._row0[:, 0] + _clip(
-            np.floor((x_new + self._edge0 - g.front_axle) / DX).astype(np.int64), 0, N_CELLS - 1
-        )] > CLIMB * g.r_wheel
+        blocked = (
+            h_flat[
+                self._row0[:, 0]
+                + _clip(
+                    np.floor((x_new + self._edge0 - g.front_axle) / DX).astype(np.int64),
+                    0,
+                    N_CELLS - 1,
+                )
+            ]
+            > CLIMB * g.r_wheel
+        )
         blocked = blocked & (v_new > 0.0)
         v_new = np.where(blocked, 0.0, v_new)
         stalled = (v_new <= 0.0) & ~exiting

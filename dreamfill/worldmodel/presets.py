@@ -21,6 +21,8 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
     "paper": ModelConfig(hidden_size=512, n_mixtures=3),
     # Small enough to train in minutes on 2 CPU cores.
     "quick": ModelConfig(hidden_size=64, n_mixtures=3),
+    # The paper's architecture; what differs is in TRAIN_PRESETS["dreamfill"].
+    "dreamfill": ModelConfig(hidden_size=512, n_mixtures=3),
 }
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(batch_size=64, lr=1e-3, max_epochs=100, patience=10),
@@ -30,6 +32,15 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # 1.77 → 1.10 of the spread) but doubled the wheel speed's (2.6 → 5.0); 0.15 was worse on
     # all 6 one-step errors and on mass MAPE (3.5 → 8.7 %).
     "quick": TrainConfig(batch_size=16, lr=3e-3, max_epochs=40, patience=6, mass_weight=100.0),
+    # The paper's training on all fillings (the §5.1 filter off: our labels are exact, and the
+    # stuck and light fillings are the only ones that show what a bad command costs). On the
+    # quick data (field v1, quick size) that was the one change that did not hurt: h = dream
+    # mass MAPE 11.0 % against 14.5 %, counterfactual mass Spearman 0.07 against −0.06, reward
+    # Spearman 0.31 against 0.26, but filled/stuck disagreement 28 % against 24 %. Tried and
+    # not taken: multi_step = 45 (h = dream angles 0.62/0.90 against 1.23/1.37 and mass MAPE
+    # 6.3 %, but h = 1 3–4× worse and counterfactual mass Spearman −0.27, disagreement 41 %).
+    # No candidate met the counterfactual targets; see the README.
+    "dreamfill": TrainConfig(batch_size=64, lr=1e-3, max_epochs=100, patience=10, filter=False),
 }
 
 
