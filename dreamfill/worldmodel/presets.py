@@ -33,13 +33,14 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # all 6 one-step errors and on mass MAPE (3.5 → 8.7 %).
     "quick": TrainConfig(batch_size=16, lr=3e-3, max_epochs=40, patience=6, mass_weight=100.0),
     # The paper's training on all fillings (the §5.1 filter off: our labels are exact, and the
-    # stuck and light fillings are the only ones that show what a bad command costs). On the
-    # quick data (field v1, quick size) that was the one change that did not hurt: h = dream
-    # mass MAPE 11.0 % against 14.5 %, counterfactual mass Spearman 0.07 against −0.06, reward
-    # Spearman 0.31 against 0.26, but filled/stuck disagreement 28 % against 24 %. Tried and
-    # not taken: multi_step = 45 (h = dream angles 0.62/0.90 against 1.23/1.37 and mass MAPE
-    # 6.3 %, but h = 1 3–4× worse and counterfactual mass Spearman −0.27, disagreement 41 %).
-    # No candidate met the counterfactual targets; see the README.
+    # stuck and light fillings are the only ones that show what a bad command costs). Measured
+    # on the quick data and size only (field v1), against the quick preset: h = dream mass
+    # MAPE 11.0 % against 14.5 %, counterfactual mass / reward Spearman 0.07 / 0.31 against
+    # −0.06 / 0.26, but h = dream signals worse on 5 of 6 and filled/stuck disagreement 28 %
+    # against 24 %: mixed, inside the run-to-run spread. Kept for the reason above, not for a
+    # measured win. Tried and not taken: multi_step = 45 (h = dream angles 0.62 / 0.90 against
+    # 1.23 / 1.37, mass MAPE 6.3 %, but h = 1 3–4× worse, counterfactual mass Spearman −0.27
+    # and disagreement 41 %). No candidate met the counterfactual targets.
     "dreamfill": TrainConfig(batch_size=64, lr=1e-3, max_epochs=100, patience=10, filter=False),
 }
 
