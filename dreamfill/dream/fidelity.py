@@ -33,8 +33,14 @@ from tqdm import tqdm
 
 from dreamfill.dataset import Normalizer
 from dreamfill.errors import ConfigError
-from dreamfill.field import MACHINES, concat_piles, make_controller, make_piles, simulate_cycles
-from dreamfill.field.seeding import seed_sequences
+from dreamfill.field import (
+    MACHINES,
+    concat_piles,
+    make_controller,
+    make_piles,
+    seed_sequences,
+    simulate_cycles,
+)
 from dreamfill.signals import (
     ACT_HIGH,
     ACT_LOW,
