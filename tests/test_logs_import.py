@@ -21,7 +21,7 @@ def _csv_frame(n=500):
     cols = {"t": 5.0 + np.arange(n) * DT}
     for name, dtype in LOG_SCHEMA.items():
         if dtype == pl.Float32() and name != "m_scale":
-            cols[name] = rng.normal(size=n).round(4)
+            cols[name] = rng.uniform(0, 1, n).round(4)  # inside every signal's range
     cols["m_scale"] = rng.uniform(0, 9000, n).round(1)
     cols["m_scale_valid"] = (rng.random(n) < 0.5).astype(int)
     return pl.DataFrame(cols)
@@ -132,7 +132,7 @@ def _truth(t):
         "f_tilt_n": 1e5 * np.cos(t),
         "f_lift_n": 2e5 + 1e5 * np.sin(2 * t),
         "v": 1.0 + 0.5 * np.sin(t),
-        "tau": 100 * np.cos(t),
+        "tau": 120 + 100 * np.cos(t),
         "u": (np.sin(3 * t), np.cos(3 * t), 0.5 + 0.5 * np.sin(t)),
     }
 
@@ -262,3 +262,19 @@ def test_example_mapping_shipped_with_the_package_parses():
         c for c in LOG_SCHEMA if c not in ("t", "machine", "operator", "site")
     }
     assert mapping.signals["theta_tilt"].scale == pytest.approx(180 / np.pi)
+
+
+def test_rosbag_header_stamp_on_messages_without_a_header(tmp_path):
+    bag = write_bag(tmp_path / "bag", StoragePlugin.MCAP, seconds=1.0)
+    text = MAPPING.replace("max_age = 0.1", "max_age = 0.1\nuse_header_stamp = true")
+    (tmp_path / "map.toml").write_text(text)
+    with pytest.raises(LogError, match="has no header.stamp; set \\[resample\\] use_header"):
+        import_rosbag(bag, read_mapping(tmp_path / "map.toml"), tmp_path / "log.parquet")
+    assert not (tmp_path / "log.parquet").exists()
+
+
+def test_rosbag_in_si_units_without_scale_is_refused(tmp_path):
+    bag = write_bag(tmp_path / "bag", StoragePlugin.MCAP, seconds=1.0)
+    (tmp_path / "map.toml").write_text(MAPPING.replace(", scale = 0.001", ""))
+    with pytest.raises(LogError, match="kN expected, were these N"):
+        import_rosbag(bag, read_mapping(tmp_path / "map.toml"), tmp_path / "log.parquet")

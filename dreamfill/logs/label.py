@@ -27,9 +27,10 @@ import numpy as np
 import polars as pl
 from tqdm import tqdm
 
-from dreamfill.errors import ConfigError, LogError, read_toml
+from dreamfill.cycle import loading_spans, penetrates
+from dreamfill.errors import ConfigError, LogError, check_keys, number, read_toml
 from dreamfill.logs.fills import FILLS_SCHEMA, PER_SAMPLE, validate_fills
-from dreamfill.logs.log import GapReport, iter_log
+from dreamfill.logs.log import READ_ERRORS, GapReport, iter_log
 from dreamfill.signals import DT, F_LIFT_PENETRATION, THETA_TILT_EXIT
 
 UNKNOWN = "unknown"
@@ -68,6 +69,20 @@ class LabelConfig:
     """A weighing below this [kg] is an empty bucket (an approach given up): no filling. Kept
     tiny: a badly curled bucket with 40 kg is still a filling; §5.1's filter drops it later."""
 
+    def __post_init__(self) -> None:
+        self.check("LabelConfig")
+
+    def check(self, source: str | Path) -> None:
+        """Every threshold finite and physically sensible, min < max; ConfigError naming
+        `source` and the field otherwise (a time of 1e9 s would allocate hundreds of GiB)."""
+        for name, (low, high, unit, low_open) in _LABEL_BOUNDS.items():
+            number(source, f"field {name!r}", getattr(self, name), low, high, unit, low_open)
+        if self.min_loading_time >= self.max_loading_time:
+            raise ConfigError(
+                f"{source}: min_loading_time = {self.min_loading_time:g} s must be below "
+                f"max_loading_time = {self.max_loading_time:g} s"
+            )
+
     def samples(self, seconds: float) -> int:
         return int(round(seconds / DT))
 
@@ -76,14 +91,30 @@ class LabelConfig:
         """Thresholds from a TOML file of `name = number` lines (any subset of the fields)."""
         path = Path(path)
         doc = read_toml(path, "labeller config")
-        names = [f.name for f in fields(cls)]
-        unknown = [k for k in doc if k not in names]
-        if unknown:
-            raise ConfigError(f"{path}: unknown field(s) {unknown}; expected some of {names}")
-        bad = [k for k, v in doc.items() if isinstance(v, bool) or not isinstance(v, int | float)]
-        if bad:
-            raise ConfigError(f"{path}: field(s) {bad} must be numbers (signal units, seconds)")
-        return cls(**{k: float(v) for k, v in doc.items()})
+        check_keys(path, "", doc, [f.name for f in fields(cls)])
+        values = {k: number(path, f"field {k!r}", v) for k, v in doc.items()}
+        try:
+            return cls(**values)
+        except ConfigError as err:  # name the file, not the class
+            raise ConfigError(f"{path}{str(err).removeprefix('LabelConfig')}") from None
+
+
+_LABEL_BOUNDS: dict[str, tuple[float, float, str, bool]] = {
+    # field: (low, high, unit, low excluded)
+    "f_lift_penetration": (0.0, 1200.0, "kN", True),
+    "theta_tilt_exit": (0.0, 70.0, "deg", True),
+    "theta_lift_max": (-10.0, 60.0, "deg", True),
+    "theta_tilt_flat": (0.0, 70.0, "deg", True),
+    "quiet_time": (0.0, 60.0, "s", False),
+    "v_approach": (-2.0, 5.0, "m/s", False),
+    "approach_time": (0.0, 60.0, "s", False),
+    "min_loading_time": (0.0, 600.0, "s", False),
+    "max_loading_time": (0.0, 600.0, "s", True),
+    "max_weigh_delay": (0.0, 600.0, "s", True),
+    "min_mass": (0.0, 20_000.0, "kg", False),
+}
+"""Bounds of the labeller's thresholds: the signals' ranges, and times up to minutes (the
+labeller holds a carried-over tail of max_loading_time + max_weigh_delay in memory)."""
 
 
 @dataclass
@@ -111,13 +142,21 @@ def find_fillings(
     """Filling boundaries in one gap-free series: (start, end, too_long) sample indices.
 
     `start` is the first sample above the penetration force, `end` the first sample at or past
-    the exit tilt angle (inclusive). `too_long` holds the starts of candidates dropped for
-    their length.
+    the exit tilt angle (inclusive): the penetration and exit tests of `dreamfill.cycle`
+    (`loading_spans`), with the log-specific checks of `config` on top (quiet spell, pose,
+    approach speed, length). `too_long` holds the starts of candidates dropped for their
+    length.
     """
     n = len(f_lift)
     idx = np.arange(n)
-    above = f_lift > config.f_lift_penetration
-    rising = np.flatnonzero(above[1:] & ~above[:-1]) + 1
+    # The cycle's own tests (dreamfill.cycle): penetration crossings and the exit after each.
+    rising, exits = loading_spans(
+        f_lift,
+        theta_tilt,
+        f_lift_penetration=config.f_lift_penetration,
+        theta_tilt_exit=config.theta_tilt_exit,
+    )
+    above = penetrates(f_lift, config.f_lift_penetration)
     # Last sample above the threshold before each crossing: quiet spell = distance to it.
     last_above = np.maximum.accumulate(np.where(above, idx, -(10**9)))
     quiet = rising - 1 - last_above[rising - 1] >= config.samples(config.quiet_time)
@@ -127,12 +166,9 @@ def find_fillings(
     # Peak wheel speed before each crossing: a [candidates, window] gather (few candidates).
     window = np.arange(1, config.samples(config.approach_time) + 1)
     v_peak = v[np.maximum(rising[:, None] - window, 0)].max(axis=1, initial=-np.inf)
-    starts = rising[quiet & pose & (v_peak >= config.v_approach)]
-    at_exit = theta_tilt >= config.theta_tilt_exit
-    exits = np.flatnonzero(at_exit[1:] & ~at_exit[:-1]) + 1
-    k = np.searchsorted(exits, starts, side="right")
-    has_exit = k < len(exits)
-    starts, ends = starts[has_exit], exits[k[has_exit]]
+    keep = quiet & pose & (v_peak >= config.v_approach)
+    has_exit = keep & (exits < n)
+    starts, ends = rising[has_exit], exits[has_exit]
     # A start counts only if it is the last one before its exit (retries after backing out).
     next_start = np.append(starts[1:], n)
     last = next_start > ends
@@ -203,7 +239,7 @@ def read_pile_records(path: str | Path) -> pl.DataFrame:
         raise LogError(f"{path}: no such pile-records file")
     try:
         df = pl.read_csv(path) if path.suffix == ".csv" else pl.read_parquet(path)
-    except Exception as err:  # polars raises several error types for broken files
+    except READ_ERRORS as err:  # polars raises several error types (and panics) on broken files
         raise LogError(f"{path}: unreadable pile records ({err})") from err
     missing = [c for c in PILE_RECORD_COLUMNS if c not in df.columns]
     if missing:
