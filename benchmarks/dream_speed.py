@@ -63,6 +63,9 @@ def synthetic_fills(n: int = 64, seed: int = 0) -> pl.DataFrame:
             "u_lift": rng.uniform(-1, 1, length),
             "u_throttle": rng.uniform(0, 1, length),
         }
+        # Only the last sample reaches the exit tilt (as every recorded filling does, which the
+        # fills contract checks): the tilt statistics keep the exit far out for the dream.
+        obs["theta_tilt"][-1] = 40.5
         cols = {"fill_id": np.full(length, i), "t": np.arange(length) * DT}
         cols |= {k: v.astype(np.float32) for k, v in (obs | act).items()}
         cols |= {
