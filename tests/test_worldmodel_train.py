@@ -85,16 +85,22 @@ def test_resume_after_a_stop_ends_with_the_same_weights(fills, tmp_path):
         )
 
 
-def test_input_noise_changes_training_and_resumes_exactly(fills, tmp_path):
-    noisy = dataclasses.replace(CFG, max_epochs=2, input_noise=0.1)
+def _changes_training_and_resumes_exactly(fills, tmp_path, **option):
+    """A training option (2 epochs) gives other weights than the plain run, and a run stopped
+    after 3 batches and resumed ends on the same bits as an uninterrupted one."""
+    config = dataclasses.replace(CFG, max_epochs=2, **option)
     _run(fills, tmp_path / "clean", config=dataclasses.replace(CFG, max_epochs=2))
-    _run(fills, tmp_path / "full", config=noisy)
-    _run(fills, tmp_path / "part", config=noisy, max_batches=3)
-    _run(fills, tmp_path / "part", config=noisy, resume=True)
+    _run(fills, tmp_path / "full", config=config)
+    _run(fills, tmp_path / "part", config=config, max_batches=3)
+    _run(fills, tmp_path / "part", config=config, resume=True)
     a, b = _weights(tmp_path / "full" / "last"), _weights(tmp_path / "part" / "last")
     assert all(torch.equal(a[k], b[k]) for k in a)
     clean = _weights(tmp_path / "clean" / "last")
     assert not all(torch.equal(a[k], clean[k]) for k in a)
+
+
+def test_input_noise_changes_training_and_resumes_exactly(fills, tmp_path):
+    _changes_training_and_resumes_exactly(fills, tmp_path, input_noise=0.1)
     with pytest.raises(ConfigError, match="input_noise"):
         TrainConfig(input_noise=-0.1)
 
@@ -124,6 +130,17 @@ def test_bf16_trains_where_supported(fills, tmp_path):
 def test_presets_and_toml(tmp_path):
     model, config = load_preset("paper")
     assert (model.hidden_size, model.n_mixtures) == (512, 3)
+    # the paper preset stays the paper (Eq. 10: mass weight 1, the §5.1 filter on, teacher
+    # forcing); dreamfill is the paper's architecture trained on all fillings
+    assert (config.mass_weight, config.filter, config.multi_step, config.input_noise) == (
+        1.0,
+        True,
+        0,
+        0.0,
+    )
+    ours, ours_cfg = load_preset("dreamfill")
+    assert ours == model and not ours_cfg.filter
+    assert dataclasses.replace(ours_cfg, filter=True) == config
     path = tmp_path / "p.toml"
     path.write_text('base = "quick"\n[model]\nhidden_size = 24\n[train]\nlr = 0.01\n')
     model, config = load_preset(path)
@@ -263,3 +280,19 @@ def test_a_killed_run_resumes_to_the_same_weights(fills, tmp_path):
     a, b = _weights(run / "last"), _weights(tmp_path / "whole" / "last")
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert not list(tmp_path.glob("killed/.*.tmp-*"))
+
+
+def test_multi_step_loss_trains_on_free_runs_and_resumes_exactly(fills, tmp_path):
+    """The K-step free-running loss changes the weights and resumes to the same bits."""
+    from dreamfill.dataset import Normalizer, ObsCoding, Sequences
+    from dreamfill.worldmodel.train import multi_step_nll
+
+    _changes_training_and_resumes_exactly(fills, tmp_path, multi_step=8)
+    # the loss itself: finite, counts K·6 values per filling long enough
+    seqs = Sequences(fills, Normalizer.fit(fills))
+    batch = seqs.batch(list(range(8)))
+    model = load_checkpoint(tmp_path / "full" / "last").model
+    nll, values = multi_step_nll(model, batch, ObsCoding(None), 8, seed=0)
+    assert values == 8 * 8 * 6 and torch.isfinite(nll)
+    with pytest.raises(ConfigError, match="multi_step"):
+        TrainConfig(multi_step=-1)

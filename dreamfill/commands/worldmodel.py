@@ -56,23 +56,44 @@ def register(app: typer.Typer) -> None:
         max_batches: int = typer.Option(
             None, help="stop after this many batches (resume later with --resume)"
         ),
+        ensemble: int = typer.Option(
+            None, help="train K members (seeds seed … seed+K−1, one split) into --out/member-k"
+        ),
+        bootstrap: bool = typer.Option(
+            None, "--bootstrap/--no-bootstrap", help="each member on a bootstrap resample"
+        ),
+        filter_: bool = typer.Option(
+            None,
+            "--filter/--no-filter",
+            help="the paper's filter (§5.1) before splitting (default: the preset's); "
+            "--no-filter trains on all fillings, stuck and light ones included",
+        ),
     ) -> None:
         """Train the world model (Adam, whole-filling BPTT, early stopping on the 5 % split).
 
-        Runs unchanged under `torchrun --nproc-per-node N` (DDP).
+        Runs unchanged under `torchrun --nproc-per-node N` (DDP). `--ensemble K` trains K
+        members into one directory that the dream reads as an ensemble.
         """
         from dreamfill.logs.fills import read_fills
-        from dreamfill.worldmodel.checkpoint import LAST, load_checkpoint
+        from dreamfill.worldmodel.checkpoint import (
+            ENSEMBLE,
+            LAST,
+            ensemble_members,
+            load_checkpoint,
+        )
         from dreamfill.worldmodel.presets import load_preset, preset_toml
-        from dreamfill.worldmodel.train import TrainConfig, resolve_device, train
+        from dreamfill.worldmodel.train import TrainConfig, resolve_device, train, train_ensemble
 
         check_out_dir(out)
         resolve_device(device)  # a clear error before any data is read
         if max_batches is not None and max_batches < 1:
             raise ConfigError(f"--max-batches {max_batches}: expected at least 1")
 
+        if ensemble is None and (out / ENSEMBLE).is_file():
+            ensemble = len(ensemble_members(out))
         if resume and preset is None:
-            saved = load_checkpoint(out / LAST)
+            first = ensemble_members(out)[0] if ensemble else out
+            saved = load_checkpoint(first / LAST)
             model_cfg = saved.config
             try:
                 train_cfg = TrainConfig(**saved.train_config)
@@ -84,17 +105,21 @@ def register(app: typer.Typer) -> None:
         else:
             preset_name = preset or "quick"
             model_cfg, train_cfg = load_preset(preset_name)
-        overrides = {"precision": precision, "seed": seed, "max_epochs": max_epochs}
+        overrides = {
+            "precision": precision,
+            "seed": seed,
+            "max_epochs": max_epochs,
+            "bootstrap": bootstrap,
+            "filter": filter_,
+        }
+        if resume and preset is None and ensemble:
+            overrides["seed"] = seed if seed is not None else train_cfg.split_seed_used
         train_cfg = dataclasses.replace(
             train_cfg, **{k: v for k, v in overrides.items() if v is not None}
         )
         fills = read_fills(data)
         rank0 = int(os.environ.get("RANK", "0")) == 0
-        result = train(
-            fills,
-            model_cfg,
-            train_cfg,
-            out,
+        common = dict(
             resume=resume,
             device=device,
             max_batches=max_batches,
@@ -102,6 +127,11 @@ def register(app: typer.Typer) -> None:
             log=typer.echo if rank0 else (lambda *_: None),
             extra={"preset": preset_name},
         )
+        if ensemble:
+            results = train_ensemble(fills, model_cfg, train_cfg, out, ensemble, **common)
+            result = results[-1]
+        else:
+            result = train(fills, model_cfg, train_cfg, out, **common)
         if rank0:
             (out / "preset.toml").write_text(preset_toml(model_cfg, train_cfg))
             state = "finished" if result.finished else "stopped (resume with --resume)"
@@ -111,7 +141,9 @@ def register(app: typer.Typer) -> None:
                 + f"; best held-out NLL {result.best_nll:.4f} nats per predicted value; "
                 f"{result.samples_per_s:,.0f} samples/s; "
                 + (
-                    f"model in {out / 'best'}"
+                    f"model in {out} ({ensemble} members)"
+                    if ensemble
+                    else f"model in {out / 'best'}"
                     if (out / "best").is_dir()
                     else f"state in {out / LAST}"
                 )
@@ -130,8 +162,18 @@ def register(app: typer.Typer) -> None:
         ),
         device: str = typer.Option("cpu", help="cpu, cuda or cuda:N"),
         overwrite: bool = typer.Option(False, help="replace an existing metrics.json"),
+        counterfactual: bool = typer.Option(
+            False,
+            help="also run command programs in the field and in the dream from the same "
+            "primed pile states (counterfactual fidelity; counterfactual.png)",
+        ),
+        programs: int = typer.Option(200, help="--counterfactual: command programs"),
+        states: int = typer.Option(4, help="--counterfactual: pile states per program"),
     ) -> None:
-        """Evaluate at horizons 1, 10, T (§6.1): RMSE per signal, final-mass MAPE, figures."""
+        """Evaluate at horizons 1, 10, T (§6.1) and h = dream: RMSE per signal, final-mass
+        MAPE, figures; with --counterfactual, the dream against the field under command
+        programs (Spearman of mass and loading time, filled/stuck disagreement, command
+        response)."""
         import polars as pl
         import torch
 
@@ -174,7 +216,11 @@ def register(app: typer.Typer) -> None:
         with torch.inference_mode():
             result = rollouts(ckpt.model, seqs, config)
         preset = ckpt.meta.get("preset")
-        target = {"paper": TARGET_MAPE_PAPER, "quick": TARGET_MAPE_QUICK}.get(preset)
+        target = {
+            "paper": TARGET_MAPE_PAPER,
+            "dreamfill": TARGET_MAPE_PAPER,
+            "quick": TARGET_MAPE_QUICK,
+        }.get(preset)
         m = metrics(seqs, result, target)
         m["model"] = str(ckpt.directory)
         m["data"] = str(data)
@@ -191,6 +237,25 @@ def register(app: typer.Typer) -> None:
             position = int(hits[0])
         plot_horizons(seqs, result, position, out / "horizons.png")
         plot_mass(m, out / "mass.png")
-        _write_json_atomic(metrics_path, m)
         typer.echo(format_metrics(m))
+        if counterfactual:
+            # The dream and the field composed here (a command): the world model stage does
+            # not import the dream.
+            from dreamfill.dream.fidelity import (
+                CounterfactualConfig,
+                format_counterfactual,
+                plot_counterfactual,
+            )
+            from dreamfill.dream.fidelity import counterfactual as run_counterfactual
+            from dreamfill.worldmodel.checkpoint import load_ensemble
+
+            members = load_ensemble(model, map_location=dev)
+            cf_config = CounterfactualConfig(n_programs=programs, n_states=states, seed=seed)
+            cf, raw = run_counterfactual(
+                [c.model for c in members], members[0].normalizer, cf_config
+            )
+            m["counterfactual"] = cf
+            plot_counterfactual(raw, cf, out / "counterfactual.png")
+            typer.echo(format_counterfactual(cf))
+        _write_json_atomic(metrics_path, m)
         typer.echo(f"wrote {metrics_path}, {out / 'horizons.png'}, {out / 'mass.png'}")

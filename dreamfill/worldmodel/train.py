@@ -24,6 +24,7 @@ import numpy as np
 import polars as pl
 import torch
 import torch.distributed as dist
+from torch.nn.utils.rnn import pack_padded_sequence
 from tqdm import tqdm
 
 from dreamfill.dataset import (
@@ -38,7 +39,7 @@ from dreamfill.dataset import (
     split_fills,
 )
 from dreamfill.errors import CheckpointError, ConfigError, UserError
-from dreamfill.signals import OBSERVATIONS
+from dreamfill.signals import OBSERVATIONS, prime_length
 from dreamfill.worldmodel.checkpoint import (
     BEST,
     LAST,
@@ -56,6 +57,7 @@ from dreamfill.worldmodel.model import (
     marginal,
     mixture_log_prob,
 )
+from dreamfill.worldmodel.rollout import mixture_mean
 
 PRECISIONS = ("float32", "bf16")
 
@@ -88,6 +90,20 @@ class TrainConfig:
     """Apply the paper's filter (§5.1: < 15 s, > 6 000 kg) before splitting."""
     checkpoint_every: int = 0
     """Also save `last/` every this many batches (0: only at the end of each epoch)."""
+    split_seed: int = -1
+    """Seeds the train/held-out split instead of `seed` (−1: `seed`). Ensemble members share
+    it, so they share the split and the normaliser."""
+    bootstrap: bool = False
+    """Train on a bootstrap resample of the training fillings (drawn with replacement, seeded
+    by `seed`): the bootstrapped ensembles of PETS/MBPO."""
+    multi_step: int = 0
+    """Free-running steps K of the multi-step loss (0: off, the paper's teacher forcing). From
+    one random point of every filling after its priming share, the model runs K steps on its
+    own mixture means (differentiable: no sampling, unlike the scheduled sampling that was
+    tried and removed) with the recorded commands, and the NLL of the true x over those steps
+    is added to the loss. The state at the start point comes from teacher forcing (detached)."""
+    multi_step_weight: float = 1.0
+    """Weight of the multi-step NLL (per predicted value) against the teacher-forced one."""
     input_noise: float = 0.0
     """Std (normalised units) of Gaussian noise added to the observation inputs x_t while
     training, never to the targets: against exposure bias, the model cannot copy x_t and must
@@ -108,6 +124,8 @@ class TrainConfig:
             "precision": self.precision in PRECISIONS,
             "checkpoint_every": self.checkpoint_every >= 0,
             "input_noise": self.input_noise >= 0,
+            "multi_step": self.multi_step >= 0,
+            "multi_step_weight": self.multi_step_weight >= 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -116,6 +134,11 @@ class TrainConfig:
                 f"(batch_size/max_epochs/patience >= 1, lr/grad_clip > 0, test_fraction in "
                 f"(0, 1), split_by in {SPLIT_BY}, precision in {PRECISIONS}, input_noise >= 0)"
             )
+
+    @property
+    def split_seed_used(self) -> int:
+        """The seed of the train/held-out split: `split_seed`, or `seed` when it is −1."""
+        return self.seed if self.split_seed < 0 else self.split_seed
 
 
 class TrainingDiverged(UserError):
@@ -147,6 +170,45 @@ def sequence_nll(
     nll_m = -mixture_log_prob(*last, batch.target_m.unsqueeze(-1)).sum()
     values = len(OBSERVATIONS) * int(batch.mask.sum()) + int(batch.last.shape[0])
     return nll_x, nll_m, values
+
+
+def multi_step_nll(
+    model: WorldModel, batch: Batch, coding: ObsCoding, steps: int, seed: int
+) -> tuple[torch.Tensor, int]:
+    """Summed NLL of x over `steps` free-running steps from one random start per filling.
+
+    The start t0 of each filling is drawn (seeded) in [prime_length, last − steps]; the state
+    after reading the true inputs up to t0 comes from the LSTM (detached), then the model's
+    own mixture mean is fed back with the recorded commands and time. Returns (NLL sum,
+    number of predicted x values); fillings shorter than the priming plus `steps` are left out.
+    """
+    n_steps = batch.mask.sum(1).cpu().numpy()  # model steps per filling (T − 1)
+    lo = np.array([prime_length(int(n) + 1) for n in n_steps])
+    hi = n_steps - steps
+    ok = np.flatnonzero(hi >= lo)
+    if ok.size == 0:
+        return batch.inputs.new_zeros(()), 0
+    rng = np.random.default_rng(seed)
+    t0 = rng.integers(lo[ok], hi[ok] + 1)
+    rows = torch.from_numpy(ok).to(batch.inputs.device)
+    inputs = batch.inputs[rows]
+    with torch.no_grad():
+        packed = pack_padded_sequence(
+            inputs, torch.from_numpy(t0), batch_first=True, enforce_sorted=False
+        )
+        _, state = model.lstm(packed)
+    t0_t = torch.from_numpy(t0).to(inputs.device)
+    idx = torch.arange(len(ok), device=inputs.device)
+    x = inputs[idx, t0_t, :MASS_INDEX]  # the true x at the start
+    nll = inputs.new_zeros(())
+    for j in range(steps):
+        step_in = torch.cat([x, inputs[idx, t0_t + j, MASS_INDEX:]], 1)
+        mix, state = model.step(step_in, state)
+        mix_x = marginal(Mixture(*(v.float() for v in mix)), slice(0, MASS_INDEX))
+        target = coding.target(x, batch.target_x[rows][idx, t0_t + j])
+        nll = nll - (mixture_log_prob(*mix_x, target) - coding.log_det()).sum()
+        x = coding.next_obs(x, mixture_mean(mix_x))
+    return nll, len(ok) * steps * MASS_INDEX
 
 
 def corrupt_observations(inputs: torch.Tensor, std: float, seed: int) -> torch.Tensor:
@@ -329,7 +391,9 @@ def prepare_data(
     report = None
     if config.filter:
         fills, report = filter_fills(fills)
-    train_df, test_df = split_fills(fills, config.test_fraction, config.seed, config.split_by)
+    train_df, test_df = split_fills(
+        fills, config.test_fraction, config.split_seed_used, config.split_by
+    )
     normalizer = Normalizer.fit(train_df)
     info = {
         "data": fingerprint(fills),
@@ -384,7 +448,8 @@ def train(
     test_seqs = Sequences(test_df, normalizer, keep_raw=False)
     if d.main:
         log(
-            f"split by {config.split_by} (seed {config.seed}): {len(train_seqs)} training, "
+            f"split by {config.split_by} (seed {config.split_seed_used}): "
+            f"{len(train_seqs)} training, "
             f"{len(test_seqs)} held-out fillings; {train_seqs.n_steps} training steps"
         )
     if d.world > 1 and config.batch_size < d.world:
@@ -467,6 +532,11 @@ def train(
             directory, model, normalizer, config, extra, training_state=state, overwrite=True
         )
 
+    pool = np.arange(len(train_seqs))  # the fillings batches draw from
+    if config.bootstrap:
+        pool = np.sort(
+            np.random.default_rng([config.seed, 0xB007]).integers(0, len(pool), len(pool))
+        )
     # SIGTERM (a job scheduler's stop) is handled like SIGINT: finish the batch, save last/
     # with the training state, return unfinished (resume with --resume).
     stop_signal: list[int] = []
@@ -482,7 +552,7 @@ def train(
     model.train()
     while not finished:
         epoch = loop["epoch"]
-        batches = epoch_batches(len(train_seqs), config.batch_size, config.seed, epoch)
+        batches = [pool[b] for b in epoch_batches(len(pool), config.batch_size, config.seed, epoch)]
         if d.world > 1:  # every rank needs at least one filling of each batch
             batches = [b for b in batches if len(b) >= d.world]
         bar = tqdm(
@@ -504,6 +574,9 @@ def train(
             with autocast(config.precision, dev):
                 mixture, _ = ddp_model(inputs)
             nll_x, nll_m, values = sequence_nll(mixture, batch, coding)
+            if config.multi_step:
+                seed = (config.seed * 1_000_003 + loop["step"]) * 1_013 + d.rank
+                ms_nll, ms_values = multi_step_nll(model, batch, coding, config.multi_step, seed)
             g_nll_x, g_nll_m, g_values, g_steps, g_stop = _all_sum(
                 [nll_x.item(), nll_m.item(), values, float(batch.mask.sum()), len(stop_signal)],
                 d,
@@ -520,6 +593,9 @@ def train(
                 )
             # Normalised by the global count; DDP averages over ranks, hence × world.
             loss = (nll_x + config.mass_weight * nll_m) * (d.world / g_values)
+            if config.multi_step and ms_values:
+                # per predicted value of this rank's free runs (DDP averages the ranks)
+                loss = loss + config.multi_step_weight * ms_nll / ms_values
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
@@ -582,6 +658,85 @@ def train(
     return TrainResult(
         out, loop["epoch"], loop["best_nll"], True, stopped_early, _rate(samples, t_start)
     )
+
+
+def train_ensemble(
+    fills: pl.DataFrame,
+    model_config: ModelConfig,
+    config: TrainConfig,
+    out: str | Path,
+    members: int,
+    *,
+    resume: bool = False,
+    log=print,
+    extra: dict | None = None,
+    **kwargs,
+) -> list[TrainResult]:
+    """Train `members` world models into one ensemble directory `out`.
+
+    Member k is an ordinary training run in `out/member-k` (its own best/, last/, resume and
+    checkpoint errors) with seed `config.seed + k`; all share the split (and so the
+    normaliser) of `config.seed`. With `config.bootstrap` each trains on its own bootstrap
+    resample. `out/ensemble.json` lists the members; `resume` continues every member where it
+    stopped (finished ones return at once). Members are trained one after another:
+    PyTorch's fused LSTM per member is faster on CPU than one batched module stepped in
+    Python (see the ensemble benchmark in the README).
+    """
+    import json
+
+    from dreamfill.worldmodel.checkpoint import ENSEMBLE, ensemble_members
+
+    if members < 1:
+        raise ConfigError(f"--ensemble must be >= 1 members, got {members}")
+    out = Path(out)
+    names = [f"member-{k}" for k in range(members)]
+    index = out / ENSEMBLE
+    if index.exists():
+        existing = [p.name for p in ensemble_members(out)]
+        if not resume:
+            raise CheckpointError(
+                f"{out}: already holds an ensemble; pass --resume to continue it or choose "
+                "another --out"
+            )
+        if existing != names:
+            raise CheckpointError(
+                f"{index}: lists members {existing}, but {members} were asked for; resume "
+                "with the same --ensemble"
+            )
+    elif resume:
+        raise CheckpointError(f"{index}: missing, nothing to resume")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        doc = {
+            "members": names,
+            "seeds": [config.seed + k for k in range(members)],
+            "split_seed": config.split_seed_used,
+            "bootstrap": config.bootstrap,
+        }
+        tmp = index.with_name(f".{index.name}.tmp")
+        tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        tmp.replace(index)
+    split_seed = config.split_seed_used
+    results = []
+    for k, name in enumerate(names):
+        member_cfg = dataclasses.replace(config, seed=config.seed + k, split_seed=split_seed)
+        member_dir = out / name
+        log(f"ensemble member {k + 1}/{members} (seed {member_cfg.seed}) → {member_dir}")
+        again = resume and (member_dir / LAST).exists()
+        result = train(
+            fills,
+            model_config,
+            member_cfg,
+            member_dir,
+            resume=again,
+            log=log,
+            extra={**(extra or {}), "ensemble_member": k},
+            **kwargs,
+        )
+        results.append(result)
+        if not result.finished:  # stopped by max_batches: resume continues here
+            break
+    return results
 
 
 def _restore(handlers: dict) -> None:
