@@ -102,11 +102,12 @@ def action_space() -> spaces.Box:
 def check_actions(actions: Any, n: int) -> np.ndarray:
     """Actions as float32 [n, 3], clipped to the command ranges; DreamError if NaN or misshapen."""
     a = np.asarray(actions, dtype=np.float32)
-    if a.size != n * len(ACTIONS):
+    if n == 1 and a.shape == (len(ACTIONS),):
+        a = a.reshape(1, len(ACTIONS))
+    if a.shape != (n, len(ACTIONS)):  # never reshape: a (3, 4) array is not 4 commands
         raise DreamError(
             f"action has shape {a.shape}, expected {(n, len(ACTIONS))} commands {ACTIONS}"
         )
-    a = a.reshape(n, len(ACTIONS))
     if not np.isfinite(a).all():
         row, col = np.argwhere(~np.isfinite(a))[0]
         raise DreamError(

@@ -49,10 +49,16 @@ class PrimingSet:
         return len(self.fill_ids)
 
 
-def _as_list(value: Filter) -> list[str] | None:
+def _as_list(value: Filter, column: str) -> list[str] | None:
     if value is None:
         return None
-    return [value] if isinstance(value, str) else list(value)
+    if isinstance(value, str):
+        return [value]
+    if isinstance(value, list | tuple | set) and all(isinstance(v, str) for v in value):
+        return list(value)
+    raise ConfigError(
+        f"{column} filter is {value!r}; expected a name or a list of names (e.g. 'site-1')"
+    )
 
 
 def load_fills(data: str | Path | pl.DataFrame) -> tuple[pl.DataFrame, str]:
@@ -75,7 +81,7 @@ def select_fills(
 ) -> pl.DataFrame:
     """The rows of fillings matching every given filter; ConfigError if none match."""
     for column, wanted in (("pile", pile), ("material", material), ("site", site)):
-        values = _as_list(wanted)
+        values = _as_list(wanted, column)
         if values is None:
             continue
         kept = fills.filter(pl.col(column).is_in(values))
