@@ -194,9 +194,9 @@ class WMController:
             if bool(in_entry.any()):
                 a[in_entry] = self._entry_cmd[k[in_entry]]
         inputs = self.normalizer.inputs(o, a, k.to(torch.float32) * DT)
-        _, (h, c) = self.world.lstm(inputs[:, None], (carry.h[None], carry.c[None]))
+        h, c = self.world.cell(inputs, carry.h, carry.c)
         a_np = a.cpu().numpy().astype(np.float32)
-        return WMCarry(h[0], c[0], a_np, carry.tick + 1), a_np
+        return WMCarry(h, c, a_np, carry.tick + 1), a_np
 
 
 # --------------------------------------------------------------------------- save / load

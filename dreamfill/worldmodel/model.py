@@ -184,15 +184,22 @@ class WorldModel(nn.Module):
         PyTorch's own LSTM cell on the weights of `forward` (with or without autograd): the
         reference the fast free-running step of `worldmodel.rollout` is tested against.
         """
-        h, c = torch._VF.lstm_cell(  # type: ignore[attr-defined]
+        h, c = self.cell(inputs, state[0][0], state[1][0])
+        return self.mixture(h), (h.unsqueeze(0), c.unsqueeze(0))
+
+    def cell(
+        self, inputs: torch.Tensor, h: torch.Tensor, c: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The LSTM state update alone, (h, c) [B, H] in and out: what a controller running
+        the world model beside its policy needs every tick (no mixture head)."""
+        return torch._VF.lstm_cell(  # type: ignore[attr-defined]
             inputs,
-            (state[0][0], state[1][0]),
+            (h, c),
             self.lstm.weight_ih_l0,
             self.lstm.weight_hh_l0,
             self.lstm.bias_ih_l0,
             self.lstm.bias_hh_l0,
         )
-        return self.mixture(h), (h.unsqueeze(0), c.unsqueeze(0))
 
 
 def count_parameters(model: nn.Module) -> int:
