@@ -2,20 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from dreamfill.errors import ConfigError, UserError
-
-
-def _write_json_atomic(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    tmp.replace(path)
+from dreamfill.savedmodel import write_json_atomic
 
 
 def _budget(text: str) -> tuple[int, int]:
@@ -60,7 +53,7 @@ def register(app: typer.Typer) -> None:
                            progress=True)  # fmt: skip
         typer.echo(format_table(result))
         if json_path is not None:
-            _write_json_atomic(json_path, result)
+            write_json_atomic(json_path, result)
             typer.echo(f"wrote {json_path}")
 
     @field_app.command("optimum")
@@ -123,7 +116,7 @@ def register(app: typer.Typer) -> None:
         )
         result = optimum(config, progress=True)
         typer.echo(format_table(result))
-        _write_json_atomic(json_path, result)
+        write_json_atomic(json_path, result)
         typer.echo(f"wrote {json_path}")
         names = [m.name for m in resolved]
         shown = config.transfer_source if config.transfer_source in names else names[0]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 from pathlib import Path
@@ -12,15 +11,10 @@ from typing import Annotated
 import typer
 
 from dreamfill.errors import ConfigError, UserError, check_out_dir
+from dreamfill.savedmodel import write_json_atomic
 
 # torch and the world model are imported inside the commands: `dreamfill --help` and the other
 # stages' commands should not pay for loading torch.
-
-
-def _write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    tmp.replace(path)
 
 
 def register(app: typer.Typer) -> None:
@@ -257,5 +251,5 @@ def register(app: typer.Typer) -> None:
             m["counterfactual"] = cf
             plot_counterfactual(raw, cf, out / "counterfactual.png")
             typer.echo(format_counterfactual(cf))
-        _write_json_atomic(metrics_path, m)
+        write_json_atomic(metrics_path, m)
         typer.echo(f"wrote {metrics_path}, {out / 'horizons.png'}, {out / 'mass.png'}")
