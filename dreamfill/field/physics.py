@@ -176,6 +176,12 @@ def converter(g: Geometry, w: np.ndarray, v_w: np.ndarray) -> tuple[np.ndarray, 
     F = F_stall · x² · max(1 − v / (v_max · x), 0). The rim power F·v peaks at F_stall·v_max·x³/4
     (at half the coupling speed), below the absorbed P_conv·x³: the efficiency peaks at
     F_stall·v_max / (4 P_conv) and is zero at stall, as in a converter.
+
+    Why a converter when the L576 class has a power-split drive: at digging speeds (< 2 m/s)
+    both are a rimpull source that falls with engine speed and with the speed ratio, and both
+    load the engine hardest at stall; the converter gives that coupling with three data-sheet
+    numbers (stall force, coupling speed, absorbed power), and it is the harsher case for the
+    operator's push-or-lift trade-off (it takes power even when the wheels stand still).
     """
     x = w / g.w_rated
     t_in = (g.p_conv / g.w_rated) * x**2
