@@ -11,10 +11,15 @@ The experts are parameter sets of three strategies seen in operators' data (Fig.
 lift-and-crowd (lift more as the wheels slow, a light steady crowd), tilt pumping (tilt in
 pulses while lifting) and early tilt (tilt the bucket up first, then lift through the face).
 Each sees the machine with a reaction delay, adds Ornstein-Uhlenbeck noise to its commands and
-now and then makes a mistake (goes in too deep, pushes too slowly, curls too late). While
-digging they hold the bucket below `dig_tilt_max`; they curl fully back when the bucket looks
-full (`fill_target`, judged by eye with a per-filling error, when the cycle gives them a view
-of the bucket), when the boom is through the face (`finish_lift`) or at `finish_time`.
+now and then makes a mistake (goes in too deep, pushes too slowly, curls too late). As skilled
+operators do (§4, FIELD.md), they penetrate first (`lift_delay`), then lift progressively
+(`lift_ramp`, and harder as the wheels bog), curl in bursts when the machine bogs down
+(`burst_slow`; the `pump` strategy pulses anyway) and ease the throttle when the boom lags
+their lift command while the wheels stop (`throttle_ease`: the engine's power then goes to the
+pumps, not the stalled converter; this matters on the converter-heavy L586). While digging
+they hold the bucket below `dig_tilt_max`; they curl fully back when the bucket looks full
+(`fill_target`, judged by eye with a per-filling error, when the cycle gives them a view of
+the bucket), when the boom is through the face (`finish_lift`) or at `finish_time`.
 """
 
 from __future__ import annotations
@@ -30,6 +35,13 @@ from dreamfill.signals import ACT_HIGH, ACT_LOW, ACTION_REPEAT, DT, OBSERVATIONS
 STRATEGIES = ("lift-crowd", "pump", "early-tilt")
 MISTAKES = ("none", "too-deep", "too-slow", "late-curl")
 _NOISE_BLOCK = 128
+BURST = 0.4
+"""Shortest curl burst [s]: a crowd pulse an operator gives to free a bogging bucket."""
+LIFT_EXPECT = 6.0
+"""Boom rate [deg/s] per unit lift command an operator expects in the pile [est: about half
+the L576's free rate]; a boom much slower tells them the hydraulics lack power."""
+RATE_TAU = 0.3
+"""Time [s] over which an operator judges the boom's rate."""
 _V = OBSERVATIONS.index("v")
 _TILT, _LIFT = OBSERVATIONS.index("theta_tilt"), OBSERVATIONS.index("theta_lift")
 
@@ -78,6 +90,15 @@ class OperatorParams:
     """Standard deviation of the command noise (Ornstein-Uhlenbeck, 0.3 s)."""
     mistake_rate: float
     """Probability per filling of a mistake (one of MISTAKES, drawn uniformly)."""
+    lift_ramp: float = 0.02
+    """Progressive lift: the lift command grows by this much per second of digging after
+    `lift_delay` (experts raise the boom more and more as the bucket fills, §4 and FIELD.md)."""
+    burst_slow: float = 0.85
+    """Relative wheel-speed drop above which the operator curls in a burst of `pump_amp`
+    (strategies `lift-crowd` and `early-tilt`: the bogging machine is freed by curling)."""
+    throttle_ease: float = 0.4
+    """Share of the throttle the operator takes back as the wheels stop while lifting: the
+    engine then gives the pumps the power the converter would burn at stall."""
     site: str = "site-1"
     """Worksite the operator works at (for worksite logs)."""
 
@@ -107,6 +128,7 @@ OPERATORS: dict[str, OperatorParams] = {
             finish_lift=32.0,
             delay=0.2,
             noise=0.05,
+            lift_ramp=0.03,
         ),
         _op("op-c", "pump", "site-1", lift_base=0.2, pump_amp=0.6, pump_period=0.8, noise=0.12),
         _op(
@@ -119,6 +141,7 @@ OPERATORS: dict[str, OperatorParams] = {
             finish_lift=36.0,
             delay=0.35,
             mistake_rate=0.12,
+            throttle_ease=0.5,
         ),
         _op("op-e", "early-tilt", "site-2", early_tilt=18.0, tilt_base=0.2, noise=0.1),
         _op(
@@ -133,6 +156,8 @@ OPERATORS: dict[str, OperatorParams] = {
             delay=0.3,
             noise=0.15,
             mistake_rate=0.1,
+            lift_ramp=0.04,
+            burst_slow=0.75,
         ),
         # works at neither worksite: the validation set's operator not seen in training (§5.1)
         _op(
@@ -187,7 +212,8 @@ class OperatorBatch:
         bias = (1.0 + arr["view_error"] * draws[:, 2]) * np.where(mistake == 3, 0.85, 1.0)
         self.fill_target = arr["fill_target"] / bias
         for k in ("lift_gain", "v_ref", "tilt_base", "pump_period", "pump_amp", "early_tilt",
-                  "finish_time", "noise", "dig_tilt_max"):  # fmt: skip
+                  "finish_time", "noise", "dig_tilt_max", "lift_ramp", "burst_slow",
+                  "throttle_ease"):  # fmt: skip
             setattr(self, k, arr[k].astype(np.float64))
         self.delay_steps = np.rint(arr["delay"] / DT).astype(int)
         self._rngs = rngs
@@ -196,6 +222,9 @@ class OperatorBatch:
         self._ou = np.zeros((self.n, 3))
         self._finishing = np.zeros(self.n, dtype=bool)
         self._early_done = np.zeros(self.n, dtype=bool)
+        self._burst_end = np.zeros(self.n)
+        self._lift_seen = np.zeros(self.n)
+        self._boom_rate = np.zeros(self.n)
         self._block = np.zeros((self.n, 0, 3))
 
     uses_view = True
@@ -223,16 +252,32 @@ class OperatorBatch:
         v, tilt, lift, fill = seen[:, _V], seen[:, _TILT], seen[:, _LIFT], seen[:, -1]
 
         slow = np.clip((self.v_ref - v) / self.v_ref, 0.0, 1.0)
-        u_lift = np.where(t >= self.lift_delay, self.lift_base + self.lift_gain * slow, 0.0)
+        # penetrate, then lift more and more as the bucket fills (and harder as the wheels bog)
+        lifting = t >= self.lift_delay
+        ramp = self.lift_ramp * np.maximum(t - self.lift_delay, 0.0)
+        u_lift = np.where(lifting, self.lift_base + ramp + self.lift_gain * slow, 0.0)
+        # curl in bursts: a bogging machine is freed by a quick crowd (BURST s at least)
+        start = active & lifting & (slow >= self.burst_slow) & (t >= self._burst_end)
+        self._burst_end = np.where(start, t + BURST, self._burst_end)
+        burst = t < self._burst_end
         phase = np.mod(t, self.pump_period) < 0.5 * self.pump_period
         pump = np.where(phase, self.pump_amp, -0.1)
         self._early_done |= active & (tilt >= self.early_tilt)
         early = np.where(self._early_done, 0.3 * self.tilt_base * (0.5 + slow), 0.5)
-        u_tilt = np.select(
-            [self.strategy == 0, self.strategy == 1], [self.tilt_base * (0.5 + slow), pump], early
-        )
+        crowd = self.tilt_base * (0.5 + slow)
+        u_tilt = np.select([self.strategy == 0, self.strategy == 1], [crowd, pump], early)
+        u_tilt = np.where(burst & (self.strategy != 1), np.maximum(u_tilt, self.pump_amp), u_tilt)
         # hold the bucket below the exit angle while digging: curl only once through the face
         u_tilt = np.minimum(u_tilt, 0.05 * (self.dig_tilt_max - tilt))
+        # the boom's rate as the operator sees it (smoothed over RATE_TAU)
+        rate = np.where(k > 0, (lift - self._lift_seen) / DT, 0.0)
+        b = DT / RATE_TAU
+        self._boom_rate = np.where(active, (1 - b) * self._boom_rate + b * rate, self._boom_rate)
+        self._lift_seen = np.where(active, lift, self._lift_seen)
+        # ease the throttle when the boom lags the lift command while the wheels stop: the
+        # engine then gives the pumps the power the stalled converter would burn
+        lag = np.clip(1.0 - self._boom_rate / (LIFT_EXPECT * np.maximum(u_lift, 0.05)), 0, 1)
+        throttle = self.throttle * (1.0 - self.throttle_ease * slow * lag * lifting)
         full = np.nan_to_num(fill, nan=0.0) >= self.fill_target
         done = full | (lift >= self.finish_lift) | (t >= self.finish_time)
         self._finishing |= active & done
@@ -241,7 +286,7 @@ class OperatorBatch:
             [
                 np.where(fin, 1.0, u_tilt),
                 np.where(fin, 0.4, u_lift),
-                np.where(fin, 0.3, self.throttle),
+                np.where(fin, 0.3, throttle),
             ],
             axis=1,
         )
