@@ -13,7 +13,7 @@ from dreamfill.field import (
     simulate_cycles,
 )
 from dreamfill.field.seeding import seed_sequences
-from dreamfill.field.sim import DONE
+from dreamfill.field.sim import DONE, heap_factor
 from dreamfill.signals import OBS_HIGH, OBS_LOW
 
 L576 = MACHINES["L576"]
@@ -48,7 +48,8 @@ def test_weighed_mass_never_exceeds_heaped_capacity():
         : len(mats)
     ]
     records, _ = simulate_cycles(L576, piles, ctrls, seed=12)
-    cap = L576.bucket_capacity * piles.density * piles.fill_factor
+    # the bucket holds its rated heap × fill factor, heaped at the material's repose
+    cap = L576.bucket_capacity * piles.density * piles.fill_factor * heap_factor(piles.repose)
     true = np.array([r.mass_true for r in records])
     weighed = np.array([r.mass_weighed for r in records])
     assert (true <= cap * (1 + 1e-9)).all()

@@ -14,7 +14,9 @@ One `Field.step` advances every machine by DT (FIELD.md, second version):
   pile; a grounded bucket passes its vertical load to the ground;
 - the pile: material in the bucket's footprint enters it (less and less as it fills) or is
   pushed ahead like a blade's berm, the curled bucket's belly pushes what it meets, the face
-  around the bucket avalanches where it stands steeper than repose; mass is conserved;
+  around the bucket avalanches where it stands steeper than repose (onto the content already
+  in the bucket, not onto its bare floor); the bucket holds its heap at the material's angle of
+  repose, not the rating's 2:1; mass is conserved;
 - the exit keeps the loading physics: the machine brakes (≤ μ·N) before it backs away.
 
 The bucket-filling cycle of §4.2 lives here too, once, for every user: approach with the bucket
@@ -122,6 +124,24 @@ _N_PUSH = 6  # cells ahead of the edge that pushed and spilled material lands on
 _N_SLIDE = 20  # cells ahead of the edge whose slopes avalanche while digging
 
 
+STRUCK = 0.82
+"""Struck / heaped (ISO 7546) volume of a loader bucket [est: 0.8-0.85 on general-purpose
+buckets' data sheets]; the rest is the heap, rated at a 2:1 slope."""
+HEAP_RATED = np.arctan(0.5)
+"""Slope of the heap in the ISO 7546 heaped rating (2:1, 26.6°)."""
+
+
+def heap_factor(repose: np.ndarray) -> np.ndarray:
+    """Most a bucket holds / its rated heaped volume, for a material of angle of repose `repose`.
+
+    The rating heaps the struck volume at 2:1; a material stands on it at its own angle of
+    repose, so the heap (a ridge of triangular section over the mouth) scales with
+    tan(repose) / tan(26.6°). The handbook fill factor is what operators typically achieve of
+    the rated volume, so the bucket must physically hold more than that.
+    """
+    return STRUCK + (1.0 - STRUCK) * np.tan(repose) / np.tan(HEAP_RATED)
+
+
 def _clip(x, low, high):
     """np.clip without its wrapper's overhead (the field's arrays are small, the calls many)."""
     return np.minimum(np.maximum(x, low), high)
@@ -155,11 +175,15 @@ class Field:
         self._k_noise = NOISE_BLOCK
         self._n_floor = int(np.ceil(self.g.l_floor / DX))
         self._repose_step = (DX * np.tan(piles.repose))[:, None]
+        self._heap = heap_factor(piles.repose)
         # the belly rises linearly over the floor's cells from the heel to the edge
         shape = np.zeros(_N_FOOT)
         shape[_N_FOOT - self._n_floor :] = np.linspace(0.0, 1.0, self._n_floor + 1)[1:]
         self._belly_shape = shape[None, :]
         self._heel_drop = self.g.l_edge * np.sin(-self.g.psi0)  # pivot above the heel
+        # the content's surface over the floor's cells relative to its mean, in repose steps:
+        # highest at the back wall, lowest at the edge
+        self._content_slope = (0.5 * (self._n_floor - 1) - np.arange(self._n_floor))[None]
         _, _, edge0, _ = linkage(self.g, np.zeros(1), np.zeros(1), np.zeros(1))
         self._edge0 = float(edge0[0])  # edge ahead of the boom pivot, bucket flat, boom down
         self.reset()
@@ -489,10 +513,11 @@ class Field:
         self._cut_and_spill(x_e1, np.maximum(z_e1, 0.0), z_heel)
 
     def capacity(self) -> np.ndarray:
-        """Volume [m³] the bucket holds at its current tilt: heaped × fill factor when tilted."""
+        """Volume [m³] the bucket holds at its current tilt: its heap at the material's repose
+        × fill factor when tilted back (see `heap_factor`)."""
         # tilted forward (dumping) it holds less, nothing at −HOLD_FLAT / (1 − HOLD_FLAT) · 30°
         hold = _clip(HOLD_FLAT + (1 - HOLD_FLAT) * self.theta_tilt / HOLD_TILT, 0.0, 1.0)
-        return self.g.bucket_capacity * self.piles.fill_factor * hold
+        return self.g.bucket_capacity * self.piles.fill_factor * self._heap * hold
 
     def fill_view(self) -> np.ndarray:
         """How full each bucket looks [share of heaped × fill factor]: an operator's view.
@@ -515,16 +540,31 @@ class Field:
         """
         g = self.g
         idx, win = self._window(x_e)
+        n_floor = self._n_floor
         # the face around the bucket avalanches where it stands steeper than repose: material
-        # ahead of and above the mouth slides into it as the bucket rises (one sweep per step)
-        a, b = _N_FOOT - self._n_floor - 2, _N_FOOT + _N_SLIDE
+        # ahead of the mouth slides into it as the bucket rises (one sweep per step). It slides
+        # onto the material already in the bucket, not onto an empty floor: inside the footprint
+        # the slope sees the content's surface, which lies at repose against the back wall (its
+        # mean height V / (w l_floor) over the floor's mean, halfway between heel and edge), so
+        # a filling bucket takes less and less from the face and a curled one more
+        z_in = 0.5 * (z_heel + z_cut) + self.volume / (g.width * g.l_floor)
+        z_in = z_in[:, None] + self._content_slope * self._repose_step
+        z_in = np.minimum(z_in, (z_cut + g.h_mouth)[:, None])
+        heel = _N_FOOT - n_floor
+        lifted = np.maximum(z_in - win[:, heel:_N_FOOT], 0.0)
+        win[:, heel:_N_FOOT] += lifted
+        a, b = heel - 2, _N_FOOT + _N_SLIDE
         diff = win[:, a + 1 : b] - win[:, a : b - 1]
         excess = np.abs(diff) - self._repose_step
         flow = AVALANCHE * np.sign(diff) * np.maximum(excess, 0.0)
+        # the back wall passes nothing; over the edge only inflow (spilling is SPILL_TAU's)
+        flow[:, heel - 1 - a] = 0.0
+        j = _N_FOOT - 1 - a
+        flow[:, j] = np.maximum(flow[:, j], 0.0)
         win[:, a : b - 1] += flow
         win[:, a + 1 : b] -= flow
+        win[:, heel:_N_FOOT] -= lifted
         foot = win[:, :_N_FOOT]
-        n_floor = self._n_floor
         cut = _clip(foot - z_cut[:, None], 0.0, g.h_mouth)
         cut[:, : _N_FOOT - n_floor] = 0.0
         vol = g.width * DX * cut.sum(axis=1)
