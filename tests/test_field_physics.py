@@ -140,9 +140,11 @@ def test_sand_gives_more_mass_than_blasted_rock():
 
 @pytest.mark.xfail(
     strict=True,
-    reason="FIELD.md target not met in the second version: the operators take about as long "
-    "in sand as in blasted rock (the catalogue's sand rolling resistance 0.10-0.15 eats a "
-    "quarter of the traction; see `dreamfill field calibrate` and the issue 9 note)",
+    reason="FIELD.md target not met in the second version: sand fills faster per m³ (about "
+    "0.55 against 0.43-0.46 m³/s for blasted rock) but its bucket holds about 1.35 times the "
+    "volume (fill factor 1.05-1.10 against 0.75-0.85), and the fill factor scales the entry and "
+    "the capacity alike, so the time to fill does not fall with it; see `dreamfill field "
+    "calibrate`",
 )
 def test_sand_is_quicker_than_blasted_rock():
     sand, rock = _mass_time("sand-0-4", 40), _mass_time("blasted-rock-0-400", 40)
@@ -175,7 +177,9 @@ def test_random_scores_under_half_the_operators():
 @pytest.mark.xfail(
     strict=True,
     reason="calibrate's target not met in the second version: random commands get stuck (score "
-    "far below the operators) but still push ~0.75-0.8 of an operator's mass into the bucket",
+    "far below the operators) but still push ~0.7-0.8 of an operator's mass into the bucket; "
+    "a bucket pushed flat into the face until it stalls is mostly full (push-no-lift holds "
+    "5.1-5.7 t when stuck), so this is no flaw of the field",
 )
 @pytest.mark.parametrize("material", ["gravel-0-64", "gravel-3-10"])
 def test_random_weighs_under_half_the_operators(material):
