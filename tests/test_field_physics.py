@@ -141,9 +141,8 @@ def test_sand_gives_more_mass_than_blasted_rock():
 @pytest.mark.xfail(
     strict=True,
     reason="FIELD.md target not met in the second version: sand fills faster per m³ (about "
-    "0.55 against 0.43-0.46 m³/s for blasted rock) but its bucket holds about 1.35 times the "
-    "volume (fill factor 1.05-1.10 against 0.75-0.85), and the fill factor scales the entry and "
-    "the capacity alike, so the time to fill does not fall with it; see `dreamfill field "
+    "0.55 against 0.43-0.46 m³/s for blasted rock) but its fillings carry 1.3-1.4 times the "
+    "volume (about 4.7 against 3.3-3.6 m³), so they take longer; see `dreamfill field "
     "calibrate`",
 )
 def test_sand_is_quicker_than_blasted_rock():
