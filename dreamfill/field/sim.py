@@ -563,7 +563,8 @@ class Field:
         flow[:, j] = np.maximum(flow[:, j], 0.0)
         win[:, a : b - 1] += flow
         win[:, a + 1 : b] -= flow
-        win[:, heel:_N_FOOT] -= lifted
+        # (≥ 0: taking back what was added may round a bare cell to −1e-17)
+        win[:, heel:_N_FOOT] = np.maximum(win[:, heel:_N_FOOT] - lifted, 0.0)
         foot = win[:, :_N_FOOT]
         cut = _clip(foot - z_cut[:, None], 0.0, g.h_mouth)
         cut[:, : _N_FOOT - n_floor] = 0.0
@@ -575,15 +576,15 @@ class Field:
         room = np.maximum(cap - self.volume, 0.0)
         fill = _clip(self.volume / np.maximum(cap, 1e-9), 0.0, 1.0)
         # swept material × fill factor enters the bucket; of coarse material (fill factor < 1)
-        # the rest rolls off beside the bucket onto the dug floor behind the edge
+        # the rest rolls off the load back down the face ahead of the edge, where the bucket
+        # meets it again (rolling off the bucket's sides it lands beside the bucket, in the pile
+        # it was cut from: never behind the bucket, under the machine's tyres)
         eta = np.minimum(self.piles.fill_factor, 1.0)
         entry = _clip((1.0 - fill) / (1.0 - ENTRY_FREE), 0.0, 1.0)
         taken = np.minimum(vol * entry, room / eta)
-        pushed = vol - taken + g.width * DX * belly.sum(axis=1)
+        pushed = vol - eta * taken + g.width * DX * belly.sum(axis=1)
         win[:, :_N_FOOT] = foot - cut - belly
         self.volume = self.volume + eta * taken
-        n_back = _N_FOOT - n_floor
-        win[:, :n_back] += ((1.0 - eta) * taken / (g.width * DX * n_back))[:, None]
         spill = np.maximum(self.volume - cap, 0.0) * min(1.0, DT / SPILL_TAU)
         self.volume = self.volume - spill
         ahead = (pushed + spill) / (g.width * DX * _N_PUSH)
