@@ -141,8 +141,8 @@ def test_sand_gives_more_mass_than_blasted_rock():
 @pytest.mark.xfail(
     strict=True,
     reason="FIELD.md target not met in the second version: sand fills faster per m³ (about "
-    "0.55 against 0.43-0.46 m³/s for blasted rock) but its fillings carry 1.3-1.4 times the "
-    "volume (about 4.7 against 3.3-3.6 m³), so they take longer; see `dreamfill field "
+    "0.55 against 0.45-0.47 m³/s for blasted rock) but its fillings carry 1.25-1.3 times the "
+    "volume (about 4.7 against 3.6-3.8 m³), so they take longer; see `dreamfill field "
     "calibrate`",
 )
 def test_sand_is_quicker_than_blasted_rock():
@@ -178,7 +178,7 @@ def test_random_scores_under_half_the_operators():
     reason="calibrate's target not met in the second version: random commands get stuck (score "
     "far below the operators) but still push ~0.7-0.8 of an operator's mass into the bucket; "
     "a bucket pushed flat into the face until it stalls is mostly full (push-no-lift holds "
-    "5.1-5.7 t when stuck), so this is no flaw of the field",
+    "5.2-5.8 t when stuck), so this is no flaw of the field",
 )
 @pytest.mark.parametrize("material", ["gravel-0-64", "gravel-3-10"])
 def test_random_weighs_under_half_the_operators(material):
