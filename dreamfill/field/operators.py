@@ -36,12 +36,12 @@ STRATEGIES = ("lift-crowd", "pump", "early-tilt")
 MISTAKES = ("none", "too-deep", "too-slow", "late-curl")
 _NOISE_BLOCK = 128
 BURST = 0.4
-"""Shortest curl burst [s]: a crowd pulse an operator gives to free a bogging bucket."""
+"""Shortest curl burst [s]: a crowd pulse an operator gives to free a bogging bucket [est]."""
 LIFT_EXPECT = 6.0
 """Boom rate [deg/s] per unit lift command an operator expects in the pile [est: about half
 the L576's free rate]; a boom much slower tells them the hydraulics lack power."""
 RATE_TAU = 0.3
-"""Time [s] over which an operator judges the boom's rate."""
+"""Time [s] over which an operator judges the boom's rate [est: about a reaction time]."""
 _V = OBSERVATIONS.index("v")
 _TILT, _LIFT = OBSERVATIONS.index("theta_tilt"), OBSERVATIONS.index("theta_lift")
 
