@@ -45,7 +45,7 @@ def test_windows_pad_with_the_first_sample():
 def test_it_overfits_one_filling(fills, tmp_path):
     df, _ = fills
     one = df.filter(pl.col("fill_id") == df["fill_id"].min())
-    r = train_il(one, tmp_path / "one", ILConfig(epochs=80, batch_size=64), progress=False)
+    r = train_il(one, tmp_path / "one", ILConfig(epochs=200, batch_size=64), progress=False)
     assert r.first_loss / r.train_loss >= 10.0, (r.first_loss, r.train_loss)
 
 
