@@ -62,7 +62,7 @@ from dreamfill.dataset import Normalizer, fingerprint
 from dreamfill.errors import CheckpointError, ConfigError
 from dreamfill.signals import ACTION_REPEAT, ACTIONS, DT, OBSERVATIONS, prime_length
 from dreamfill.table1 import TABLE1
-from dreamfill.worldmodel.checkpoint import load_checkpoint
+from dreamfill.worldmodel.checkpoint import load_checkpoint, resolve_checkpoint
 from dreamfill.worldmodel.model import WorldModel
 
 KIND = "wm_controller"
@@ -73,6 +73,8 @@ TRAINING_STATE = "training_state.pt"
 WORLD_MODEL = "world_model"
 HIDDEN = 64
 """Units of the actor's and the critic's one hidden layer (§4.3.2)."""
+INIT_COMMANDS = ("imitate", "operator", "zero")
+GUARD_NAMES = ("none", "penalty", "terminate")
 
 
 @dataclass(frozen=True)
@@ -101,6 +103,29 @@ class AgentConfig:
     """The dream's 22.5 s rule: `truncate` (SB3 bootstraps) or `fail`."""
     entry_ticks: int = 0
     """Entry program length [samples]; 0: the dream's priming span of the median filling."""
+    shared_start: bool = True
+    """The dreams prime on exactly the entry program's `ticks` samples of each recorded
+    filling (the span the runtime drives on the machine before the policy's first decision);
+    False: on the first 10 % of each filling (§4.3.2), whatever the entry program's length."""
+    init_command: str = "imitate"
+    """The policy's initial actor: `imitate`, regressed on the recorded fillings' commands
+    (behaviour cloning on z as the world model reads each filling, see `imitation_set`: PPO
+    then starts from what the operators do, inside the data the dream was learnt from, and its
+    first episodes reach the exit angle); `operator`, the constant median command after the
+    entry span; `zero`, SB3's mean (0, 0, 0), whose dreams never reach the exit angle."""
+    imitation_epochs: int = 30
+    """Passes over the recorded decisions when `init_command` is `imitate`."""
+    log_std_init: float = -1.0
+    """Initial log standard deviation of the policy's Gaussian (SB3's default is 0: std 1,
+    a command swinging over its whole range every 225 ms)."""
+    guard: str = "none"
+    """What the dream does with an ensemble's disagreement u: `none`, `penalty` (MOPO: every
+    step's reward − guard_lambda · u) or `terminate` (MOReL: end unrewarded where u >
+    guard_threshold); needs a `train-wm --ensemble K` world model."""
+    guard_lambda: float = 1.0
+    """λ of the `penalty` guard."""
+    guard_threshold: float = 0.5
+    """Disagreement (normalised units) above which the `terminate` guard halts a dream."""
     seed: int = 0
     """Seed of PPO, the dreams and the field evaluation."""
     device: str = "cpu"
@@ -108,6 +133,12 @@ class AgentConfig:
 
     def steps_per_env(self) -> int:
         return self.n_steps or max(1, math.ceil(TABLE1.n_steps / self.n_envs))
+
+    def dream_guard(self) -> dict:
+        """The guard keywords of `BatchedDreamEnv`."""
+        return {"guard": None if self.guard == "none" else self.guard,
+                "guard_lambda": self.guard_lambda,
+                "guard_threshold": self.guard_threshold}  # fmt: skip
 
 
 # --------------------------------------------------------------------------- the controller
@@ -292,6 +323,71 @@ def default_entry(fills: pl.DataFrame, ticks: int = 0) -> EntryProgram:
     return EntryProgram.from_fills(fills, ticks=n)
 
 
+def median_command(fills: pl.DataFrame, after: int) -> np.ndarray:
+    """[3] the recorded fillings' median command over their samples from `after` on."""
+    late = fills.filter(pl.col("t") >= (after - 0.5) * DT).select(list(ACTIONS)).to_numpy()
+    if len(late) == 0:
+        raise ConfigError(f"no recorded sample lies after the {after} samples of the entry span")
+    return np.median(late, axis=0).astype(np.float32)
+
+
+@torch.no_grad()
+def imitation_set(
+    world: WorldModel, normalizer: Normalizer, fills: pl.DataFrame, entry_ticks: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(z [D, 6 + 2H], command [D, 3]) at every 225 ms decision of the recorded fillings.
+
+    The world model reads each filling as it runs beside the policy (`WMController`): z at
+    loading sample k is (x_k, h, c) after samples 0 … k−1; decisions fall at k = entry_ticks +
+    15 j; the target is the operator's mean command over the 15 samples the decision holds.
+    """
+    groups = [g.sort("t") for _, g in fills.group_by("fill_id", maintain_order=True)]
+    groups = [g for g in groups if g.height > entry_ticks]
+    if not groups:
+        raise ConfigError(f"no recorded filling is longer than the {entry_ticks}-sample entry")
+    n_max = max(g.height for g in groups)
+    b, hidden = len(groups), world.hidden_size
+    obs = torch.zeros(b, n_max, len(OBSERVATIONS))
+    act = torch.zeros(b, n_max, len(ACTIONS))
+    lengths = torch.tensor([g.height for g in groups])
+    for i, g in enumerate(groups):
+        obs[i, : g.height] = torch.from_numpy(g.select(OBSERVATIONS).to_numpy().astype(np.float32))
+        act[i, : g.height] = torch.from_numpy(g.select(ACTIONS).to_numpy().astype(np.float32))
+    t = torch.arange(n_max, dtype=torch.float32) * DT
+    inputs = normalizer.inputs(obs, act, t.expand(b, n_max))
+    x = normalizer.encode_obs(obs)
+    h = torch.zeros(b, hidden)
+    c = torch.zeros(b, hidden)
+    zs, targets = [], []
+    for k in range(n_max):
+        if k >= entry_ticks and (k - entry_ticks) % ACTION_REPEAT == 0:
+            live = lengths > k
+            zs.append(torch.cat([x[live, k], h[live], c[live]], 1))
+            window = act[live, k : k + ACTION_REPEAT]
+            counts = (lengths[live] - k).clamp(max=ACTION_REPEAT).to(torch.float32)
+            targets.append(window.sum(1) / counts[:, None])  # padding is zero
+        h, c = world.cell(inputs[:, k], h, c)
+    return torch.cat(zs), torch.cat(targets)
+
+
+def imitate(policy: Any, z: torch.Tensor, target: torch.Tensor, epochs: int, seed: int) -> float:
+    """Fit the SB3 policy's actor (its mean action) to recorded commands by MSE; the final
+    loss. The critic and the exploration std are left as they are."""
+    actor_params = [*policy.mlp_extractor.policy_net.parameters(),
+                    *policy.action_net.parameters()]  # fmt: skip
+    opt = torch.optim.Adam(actor_params, lr=1e-3)
+    gen = torch.Generator().manual_seed(seed)
+    loss = torch.tensor(float("nan"))
+    for _ in range(epochs):
+        for idx in torch.randperm(len(z), generator=gen).split(256):
+            mean = policy.action_net(policy.mlp_extractor.policy_net(z[idx]))
+            loss = ((mean - target[idx]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    return float(loss)
+
+
 class _Timer:
     """Wall time spent in the dream (env steps), in rollouts, and in gradient steps."""
 
@@ -380,20 +476,26 @@ class AgentResult(NamedTuple):
     evals: list[dict]
 
 
-def _make_ppo(env: Any, config: AgentConfig, tb_dir: Path):
+def _make_ppo(env: Any, config: AgentConfig, tb_dir: Path, command: np.ndarray | None = None):
+    """SB3 PPO with Table 1; `command` [3], if given, is the policy's initial mean action."""
     from stable_baselines3 import PPO
 
     kwargs = {**TABLE1.ppo_kwargs(), "n_steps": config.steps_per_env()}
-    return PPO(
+    ppo = PPO(
         "MlpPolicy",
         env,
-        policy_kwargs={"net_arch": {"pi": [HIDDEN], "vf": [HIDDEN]}, "activation_fn": nn.Tanh},
+        policy_kwargs={"net_arch": {"pi": [HIDDEN], "vf": [HIDDEN]}, "activation_fn": nn.Tanh,
+                       "log_std_init": config.log_std_init},  # fmt: skip
         seed=config.seed,
         device=config.device,
         tensorboard_log=str(tb_dir),
         verbose=0,
         **kwargs,
     )
+    if command is not None:  # SB3 initialises action_net with gain 0.01: the mean is its bias
+        with torch.no_grad():
+            ppo.policy.action_net.bias.copy_(torch.as_tensor(command))
+    return ppo
 
 
 def train_agent(
@@ -417,6 +519,12 @@ def train_agent(
     last_dir, best_dir = out / savedmodel.LAST, out / savedmodel.BEST
     if config.episodes < 1 or config.n_envs < 1 or config.eval_every < 1:
         raise ConfigError("episodes, n_envs and eval_every must be positive integers")
+    if config.init_command not in INIT_COMMANDS:
+        raise ConfigError(
+            f"init_command must be one of {INIT_COMMANDS}, got {config.init_command!r}"
+        )
+    if config.guard not in GUARD_NAMES:
+        raise ConfigError(f"guard must be one of {GUARD_NAMES}, got {config.guard!r}")
     state: dict = {}
     if resume:
         if not (last_dir / savedmodel.META).is_file():
@@ -427,7 +535,10 @@ def train_agent(
         config = replace(AgentConfig(**saved), episodes=config.episodes)
     elif out.exists() and any(out.iterdir()):
         raise CheckpointError(f"{out}: exists and is not empty; pick another --out or --resume")
-    world_dir = savedmodel.resolve(model_dir, "world model")
+    # An ensemble directory: member 0 runs beside the policy (and is saved with it); the dreams
+    # follow member 0 and the others supply the disagreement of the guard.
+    dream_model = Path(model_dir)
+    world_dir = resolve_checkpoint(model_dir)
     fills, source = load_fills(data)
     entry = (
         EntryProgram.from_dict(savedmodel.read_json(last_dir / ENTRY))
@@ -453,13 +564,27 @@ def train_agent(
     done_eps = int(state.get("episodes", 0))
     first_eps = done_eps
     dream_seed = config.seed + 7919 * done_eps
-    env = TimedEnv(BatchedDreamEnv(config.n_envs, world_dir, fills, config.kappa, config.w1,
+    prime_ticks = entry.ticks if config.shared_start else 0
+    env = TimedEnv(BatchedDreamEnv(config.n_envs, dream_model, fills, config.kappa, config.w1,
                                    seed=dream_seed, time_limit=config.time_limit,
-                                   device=config.device))  # fmt: skip
-    eval_env = BatchedDreamEnv(config.eval_dreams, world_dir, fills, config.kappa, config.w1,
+                                   device=config.device, prime_ticks=prime_ticks, member=0,
+                                   **config.dream_guard()))  # fmt: skip
+    if config.guard != "none" and env.venv.dreamer.n_members < 2:
+        raise ConfigError(
+            f"{dream_model}: guard {config.guard!r} needs an ensemble (train-wm --ensemble K)"
+        )
+    eval_env = BatchedDreamEnv(config.eval_dreams, dream_model, fills, config.kappa, config.w1,
                                seed=config.seed + 1, time_limit=config.time_limit,
-                               device=config.device)  # fmt: skip
-    ppo = _make_ppo(env, config, out / "tensorboard")
+                               device=config.device, prime_ticks=prime_ticks,
+                               member=0)  # fmt: skip
+    command = median_command(fills, entry.ticks) if config.init_command == "operator" else None
+    ppo = _make_ppo(env, config, out / "tensorboard", command)
+    world = load_checkpoint(world_dir, map_location=config.device)
+    imitation_loss = float("nan")
+    if config.init_command == "imitate" and not state:
+        z, target = imitation_set(world.model, world.normalizer, fills, entry.ticks)
+        imitation_loss = imitate(ppo.policy, z.to(config.device), target.to(config.device),
+                                 config.imitation_epochs, config.seed)  # fmt: skip
     if state:
         ppo.policy.load_state_dict(savedmodel.load_tensors(last_dir, POLICY))
         ppo.policy.optimizer.load_state_dict(state["optimizer"])
@@ -467,7 +592,6 @@ def train_agent(
     curves = _read_csv(out / "curves.csv") if resume else []
     evals = _read_csv(out / "eval.csv") if resume else []
     best_reward = max((e["dream_reward"] for e in evals), default=-np.inf)
-    world = load_checkpoint(world_dir, map_location=config.device)
     data_print = {"source": source, **fingerprint(fills)}
 
     def save(dir_: Path, with_state: bool, summary: dict) -> None:
@@ -532,7 +656,8 @@ def train_agent(
                 row = {"episode": float(done_eps), "timesteps": float(self.num_timesteps),
                        "reward": float(rewards[i]),
                        "loading_time": float(infos[i]["loading_time"]),
-                       "predicted_mass": float(infos[i]["predicted_mass"])}  # fmt: skip
+                       "predicted_mass": float(infos[i]["predicted_mass"]),
+                       "halted": float(infos[i].get("halted", False))}  # fmt: skip
                 curves.append(row)
                 self.logger.record_mean("episode/reward", row["reward"])
                 self.logger.record_mean("episode/loading_time", row["loading_time"])
@@ -569,6 +694,7 @@ def train_agent(
         "eval_s": timer.eval,
         "n_envs": config.n_envs,
         "n_steps_per_env": config.steps_per_env(),
+        "imitation_mse": imitation_loss,
     }
     savedmodel.write_json_atomic(out / "timing.json", timing)
     env.close()

@@ -49,6 +49,21 @@ def register(app: typer.Typer) -> None:
             int, typer.Option(help="field fillings per evaluation (0: none)")
         ] = 8,
         kappa: Annotated[float, typer.Option(help="dream temperature (Table 1: 1.1)")] = 1.1,
+        guard: Annotated[
+            str, typer.Option(help="ensemble guard: none, penalty (MOPO) or terminate (MOReL)")
+        ] = "none",
+        guard_lambda: Annotated[float, typer.Option(help="λ of --guard penalty")] = 1.0,
+        guard_threshold: Annotated[
+            float, typer.Option(help="disagreement that halts a dream (--guard terminate)")
+        ] = 0.5,
+        shared_start: Annotated[
+            bool,
+            typer.Option(help="prime the dreams on the entry program's span (else 10 %)"),
+        ] = True,
+        init_command: Annotated[
+            str,
+            typer.Option(help="initial actor: imitate (the recorded commands), operator, zero"),
+        ] = "imitate",
         seed: Annotated[int, typer.Option(help="seed")] = 0,
         device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
         resume: Annotated[bool, typer.Option(help="continue the run in --out from last/")] = False,
@@ -59,7 +74,9 @@ def register(app: typer.Typer) -> None:
         config = AgentConfig(episodes=episodes, n_envs=n_envs, n_steps=n_steps,
                              eval_every=eval_every, eval_dreams=eval_dreams,
                              field_fillings=field_fillings, kappa=kappa, seed=seed,
-                             device=device)  # fmt: skip
+                             device=device, guard=guard, guard_lambda=guard_lambda,
+                             guard_threshold=guard_threshold, shared_start=shared_start,
+                             init_command=init_command)  # fmt: skip
         r = train_agent(model, data, out, config, resume=resume)
         t = r.timing
         last = r.evals[-1] if r.evals else {}

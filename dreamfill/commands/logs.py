@@ -228,13 +228,16 @@ def register(app: typer.Typer) -> None:
         n: Annotated[int, typer.Option("--n", help="number of fillings")] = 200,
         seed: Annotated[int, typer.Option(help="seed")] = 0,
         site: Annotated[str, typer.Option(help="site identifier in the table")] = "field-test",
+        explore: Annotated[
+            float, typer.Option(help="share of fillings with operator parameters drawn anew")
+        ] = 0.0,
     ) -> None:
         """Fillings of one operator on one pile type, cut at the cycles' own phase boundaries
         (validation set §5.1, imitation set §5.3)."""
         from dreamfill.logs.worksite import FillsConfig, simulate_fills
 
         config = FillsConfig(machine=machine, operator=operator, material=material, n=n,
-                             seed=seed, site=site)  # fmt: skip
+                             seed=seed, site=site, explore=explore)  # fmt: skip
         check_out_file(out)
         with _no_empty_dirs_on_failure(out.parent):
             fills = simulate_fills(config, out)

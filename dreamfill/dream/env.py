@@ -138,11 +138,14 @@ def make_dreamer(
     device: str | torch.device | None,
     precision: str,
     compile: bool,
+    prime_ticks: int = 0,
 ) -> Dreamer:
     """Load the world model(s) and the priming fillings and check they belong together."""
     world, norm, source = load_world(model, normalizer, device)
     dev = world[0].head.weight.device
-    priming = build_priming_set(data, norm, pile=pile, material=material, site=site, device=dev)
+    priming = build_priming_set(
+        data, norm, pile=pile, material=material, site=site, device=dev, ticks=prime_ticks
+    )
     return Dreamer(world, norm, priming, kappa, source, precision=precision, compile=compile)
 
 
@@ -184,6 +187,8 @@ class DreamEnv(gym.Env):
         w1: reward normaliser [kg] (Eq. 14, Table 1: 10 000).
         seed: seed of the first reset when `reset` is called without one.
         pile, material, site: prime only on fillings of these (a name or a list of names).
+        prime_ticks: 0 primes on the first 10 % of each filling (§4.3.2); > 0 on exactly its
+            first `prime_ticks` samples, the span an `EntryProgram` drives on the machine.
         time_limit: "truncate" (the paper; SB3 bootstraps) or "fail" (terminated, reward 0).
         guard, guard_lambda, guard_threshold: what to do with an ensemble's disagreement
             (`Guard`; see the module docstring).
@@ -216,11 +221,13 @@ class DreamEnv(gym.Env):
         device: str | torch.device | None = None,
         precision: str = "float32",
         compile: bool = False,
+        prime_ticks: int = 0,
     ) -> None:
         check_options(time_limit, w1)
         self.guard = Guard(guard, float(guard_lambda), float(guard_threshold))
         self.dreamer = make_dreamer(
-            model, data, kappa, normalizer, pile, material, site, device, precision, compile
+            model, data, kappa, normalizer, pile, material, site, device, precision, compile,
+            prime_ticks,
         )
         self.kappa, self.w1, self.time_limit = self.dreamer.kappa, float(w1), time_limit
         self.observation_space = observation_space(self.dreamer.hidden_size)

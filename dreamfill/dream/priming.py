@@ -4,6 +4,12 @@
 sample lengths of 10 % of the total length and starting at the beginning of the bucket
 filling." A `PrimingSet` holds, for every filling kept by the optional pile / material / site
 filter, those first samples as normalised model inputs, padded into one tensor.
+
+`ticks` > 0 primes instead on exactly the first `ticks` samples of every filling at least
+`ticks + 1` samples long: the shared start of `dreamfill.controller.EntryProgram`, whose
+runtime drives the machine for those same `ticks` loading samples before the agent decides,
+so that the policy's first decision comes after the same span of filling in the dream and on
+the machine.
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ class PrimingSet:
     inputs: torch.Tensor
     """[F, P_max, 10] normalised model inputs (x, a, t), zero-padded past each length."""
     lengths: np.ndarray
-    """[F] priming samples of each filling (10 % of its samples, at least 1)."""
+    """[F] priming samples of each filling (10 % of its samples, at least 1; or `ticks`)."""
     fill_ids: np.ndarray
     """[F] the fillings' `fill_id`."""
     piles: tuple[str, ...]
@@ -134,10 +140,21 @@ def build_priming_set(
     material: Filter = None,
     site: Filter = None,
     device: torch.device | str = "cpu",
+    ticks: int = 0,
 ) -> PrimingSet:
-    """Read, filter and check fills, and keep each filling's first 10 % as model inputs."""
+    """Read, filter and check fills, and keep each filling's first 10 % as model inputs (or
+    its first `ticks` samples, see the module docstring)."""
+    if not (isinstance(ticks, int | np.integer) and ticks >= 0):
+        raise ConfigError(f"prime_ticks must be an integer >= 0, got {ticks!r}")
     fills, source = load_fills(data)
     fills = select_fills(fills, source, pile=pile, material=material, site=site)
+    if ticks:
+        long = fills.group_by("fill_id").len().filter(pl.col("len") > ticks)["fill_id"]
+        if long.len() == 0:
+            raise ConfigError(
+                f"{source}: no filling is longer than the {ticks} priming samples asked for"
+            )
+        fills = fills.filter(pl.col("fill_id").is_in(long.implode()))
     check_against_normalizer(fills, normalizer, source)
     fills = fills.sort(["fill_id", "t"], maintain_order=True)
     ids = fills["fill_id"].to_numpy()
@@ -151,7 +168,7 @@ def build_priming_set(
             f"{source}: filling {int(ids[starts[i]])} starts at t = {t[starts[i]]:.4g} s in column "
             "'t'; priming needs each filling from its first loading sample (t = 0)"
         )
-    prime = np.array([prime_length(int(n)) for n in lengths], dtype=np.int64)
+    prime = np.array([ticks or prime_length(int(n)) for n in lengths], dtype=np.int64)
     # Row numbers of every priming sample, filling after filling.
     rows = np.concatenate([np.arange(s, s + p) for s, p in zip(starts, prime, strict=True)])
     head = fills[rows]

@@ -46,7 +46,9 @@ from .table1 import KAPPA
 
 
 class BatchedDreamEnv(VecEnv):
-    """`n_envs` dreams of one world model; the other arguments are `DreamEnv`'s."""
+    """`n_envs` dreams of one world model; the other arguments are `DreamEnv`'s, and `member`:
+    the ensemble member every dream follows (None: one drawn per episode). A policy that runs
+    beside one member on the machine trains on that member's state, the others only judge."""
 
     def __init__(
         self,
@@ -68,15 +70,23 @@ class BatchedDreamEnv(VecEnv):
         device: str | torch.device | None = None,
         precision: str = "float32",
         compile: bool = False,
+        prime_ticks: int = 0,
+        member: int | None = None,
     ) -> None:
         if not (isinstance(n_envs, int) and n_envs >= 1):
             raise ConfigError(f"n_envs must be a positive integer, got {n_envs!r}")
         check_options(time_limit, w1)
         self.guard = Guard(guard, float(guard_lambda), float(guard_threshold))
         self.dreamer = make_dreamer(
-            model, data, kappa, normalizer, pile, material, site, device, precision, compile
+            model, data, kappa, normalizer, pile, material, site, device, precision, compile,
+            prime_ticks,
         )
         self.kappa, self.w1, self.time_limit = self.dreamer.kappa, float(w1), time_limit
+        if member is not None and not 0 <= member < self.dreamer.n_members:
+            raise ConfigError(
+                f"member {member!r}: the world model has {self.dreamer.n_members} member(s)"
+            )
+        self.member = member
         self.render_mode = None  # read by VecEnv.__init__ through get_attr
         super().__init__(n_envs, observation_space(self.dreamer.hidden_size), action_space())
         self._rngs = [seeding.np_random(None)[0] for _ in range(n_envs)]
@@ -105,6 +115,8 @@ class BatchedDreamEnv(VecEnv):
 
     def _member(self, i: int) -> int:
         """The ensemble member dream i follows next (drawn only for an ensemble)."""
+        if self.member is not None:
+            return self.member
         k = self.dreamer.n_members
         return int(self._rngs[i].integers(k)) if k > 1 else 0
 

@@ -417,6 +417,31 @@ class FillsConfig:
     """Pile faces filled in parallel; each takes n / faces fillings in a row."""
     site: str = "field-test"
     """Site identifier written to the table."""
+    explore: float = 0.0
+    """Share of fillings in which the operator explores: its digging parameters drawn anew
+    per filling from EXPLORE_RANGES (quick and light, slow and heavy, stuck), as a fleet of
+    operators varies, so a world model sees what other commands cost (0: the operator as
+    catalogued)."""
+
+
+EXPLORE_RANGES: dict[str, tuple[float, float]] = {
+    "throttle": (0.3, 1.0),
+    "lift_base": (0.0, 0.8),
+    "lift_delay": (0.0, 1.5),
+    "tilt_base": (0.0, 0.8),
+    "dig_tilt_max": (10.0, 38.0),
+    "finish_lift": (12.0, 40.0),
+    "finish_time": (1.0, 12.0),
+    "fill_target": (0.2, 1.0),
+    "noise": (0.05, 0.3),
+}
+"""[low, high] of the operator parameters an exploring filling draws (`FillsConfig.explore`):
+wide enough to curl back after 1 s or dig for 12 s, at any throttle."""
+
+
+def explore_overrides(rng: np.random.Generator) -> dict[str, float]:
+    """One exploring filling's operator parameters, drawn uniformly from EXPLORE_RANGES."""
+    return {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in EXPLORE_RANGES.items()}
 
 
 def simulate_fills(config: FillsConfig, out: str | Path, progress: bool = True) -> pl.DataFrame:
@@ -427,6 +452,8 @@ def simulate_fills(config: FillsConfig, out: str | Path, progress: bool = True) 
         raise ConfigError(f"--material {config.material!r}: expected one of {list(MATERIALS)}")
     if config.n < 1:
         raise ConfigError(f"--n {config.n}: expected at least one filling")
+    if not 0.0 <= config.explore <= 1.0:
+        raise ConfigError(f"--explore {config.explore}: expected a share in [0, 1]")
     out = Path(out)
     if out.with_suffix(".json") == out:
         raise UserError(
@@ -442,12 +469,15 @@ def simulate_fills(config: FillsConfig, out: str | Path, progress: bool = True) 
     names = [f"{config.material}-face-{i}" for i in range(faces_n)]
     piles = make_piles([config.material] * faces_n, seed=ss.spawn(1)[0], names=names)
     rounds = -(-config.n // faces_n)
+    explore_rng = np.random.default_rng([config.seed, 0xE7])  # apart from ss: explore=0 unchanged
     frames, fid = [], 0
     for j in tqdm(range(rounds), desc="fills", unit="round", disable=not progress):
         cycle_ss = ss.spawn(1)[0]
-        ctrls = [
-            make_controller(config.operator, seed=_int_seed(s)) for s in cycle_ss.spawn(faces_n)
-        ]
+        ctrls = []
+        for s in cycle_ss.spawn(faces_n):
+            explores = config.explore > 0 and explore_rng.random() < config.explore
+            overrides = explore_overrides(explore_rng) if explores else {}
+            ctrls.append(make_controller(config.operator, seed=_int_seed(s), **overrides))
         recs, piles = simulate_cycles(MACHINES[config.machine], piles, ctrls, seed=cycle_ss)
         recs = recs[: config.n - j * faces_n]
         df = records_to_fills(recs, config.machine, config.operator, config.site, fid)
