@@ -21,7 +21,7 @@ from dreamfill.agents.wm import (
 from dreamfill.controller import EntryProgram, Runtime
 from dreamfill.dataset import Normalizer
 from dreamfill.dream import BatchedDreamEnv
-from dreamfill.errors import CheckpointError
+from dreamfill.errors import CheckpointError, ConfigError
 from dreamfill.field import MACHINES, make_controller, simulate_cycles
 from dreamfill.logs.worksite import FillsConfig, simulate_fills
 from dreamfill.signals import ACTIONS, OBSERVATIONS
@@ -173,3 +173,95 @@ def test_first_observation_the_policy_sees_is_distributed_alike():
     assert not alike(dream_side, at_penetration).all()
     runtime = Runtime(Reader(entry), 1)
     assert runtime.entry is entry
+
+
+def test_shared_start_primes_the_dream_on_the_entry_span(data):
+    """prime_ticks = the entry program's ticks: every dream has read exactly those samples of
+    a recorded filling, and its state is the controller's after the same samples."""
+    root, path, fills = data
+    p = 40
+    env = BatchedDreamEnv(2, root / "wm", path, seed=0, prime_ticks=p)
+    dreamer = env.dreamer
+    assert (dreamer.priming.lengths == p).all()
+    env.reset()
+    assert all(info["loading_time"] == pytest.approx(p * 0.015) for info in env.reset_infos)
+    i = 1
+    obs, act = recorded(fills, int(dreamer.priming.fill_ids[i]))
+    dreamer._prime(np.array([i]))
+    from dreamfill.worldmodel.checkpoint import load_checkpoint
+
+    ck = load_checkpoint(root / "wm")
+    ctrl = WMController(ck.model, ck.normalizer, make_actor(6 + 16), EntryProgram(act[:p]))
+    carry = ctrl.initial(1)
+    for o in obs[:p]:
+        carry, _ = ctrl.act(carry, o[None].astype(np.float32))
+    torch.testing.assert_close(carry.h[0], dreamer._cache_h[i], atol=1e-5, rtol=1e-5)
+    with pytest.raises(ConfigError, match="longer than"):
+        BatchedDreamEnv(1, root / "wm", path, prime_ticks=10**6)
+
+
+def test_imitation_start_fits_the_recorded_commands(data):
+    """z of the imitation set is what the controller feeds its actor at a decision tick, and
+    the imitated actor's error on the recorded commands is far below the untrained one's."""
+    root, path, fills = data
+    from dreamfill.agents.wm import _make_ppo, imitate, imitation_set
+    from dreamfill.worldmodel.checkpoint import load_checkpoint
+
+    ck = load_checkpoint(root / "wm")
+    entry = default_entry(fills)
+    z, target = imitation_set(ck.model, ck.normalizer, fills, entry.ticks)
+    first = fills.filter(pl.col("fill_id") == fills["fill_id"].min()).sort("t")
+    obs = first.select(list(OBSERVATIONS)).to_numpy().astype(np.float32)
+    act = first.select(list(ACTIONS)).to_numpy()
+    # the dream primes on the recorded commands: an entry program of this filling's own
+    own = EntryProgram(act[: entry.ticks])
+    ctrl = WMController(ck.model, ck.normalizer, make_actor(6 + 16), own)
+    carry = ctrl.initial(1)
+    for o in obs[: entry.ticks]:
+        carry, _ = ctrl.act(carry, o[None])
+    want = ctrl.policy_input(carry, torch.from_numpy(obs[entry.ticks][None]))
+    torch.testing.assert_close(z[0], want[0], atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(target[0], act[entry.ticks : entry.ticks + 15].mean(0), atol=1e-5)
+    env = BatchedDreamEnv(2, root / "wm", path, seed=0)
+    ppo = _make_ppo(env, AgentConfig(n_envs=2, n_steps=8), root / "tb-il")
+    with torch.no_grad():
+        before = float(((ppo.policy.action_net(ppo.policy.mlp_extractor.policy_net(z))
+                         - target) ** 2).mean())  # fmt: skip
+    after = imitate(ppo.policy, z, target, epochs=200, seed=0)
+    assert after < 0.2 * before
+
+
+def test_guard_trains_on_an_ensemble_and_halts_dreams(data, tmp_path):
+    """--guard terminate with a tiny threshold halts dreams (recorded in curves.csv); a guard
+    on a single model is refused."""
+    root, path, fills = data
+    import json as _json
+
+    ens = tmp_path / "ens"
+    for k in range(2):
+        torch.manual_seed(k)
+        model = WorldModel(ModelConfig(hidden_size=8, n_mixtures=2)).eval()
+        save_checkpoint(ens / f"member-{k}", model, Normalizer.fit(fills), {"note": "untrained"})
+    (ens / "ensemble.json").write_text(_json.dumps({"members": ["member-0", "member-1"]}))
+    config = AgentConfig(episodes=4, n_envs=2, n_steps=8, eval_every=4, eval_dreams=2,
+                         field_fillings=0, guard="terminate", guard_threshold=1e-6)  # fmt: skip
+    train_agent(ens, path, tmp_path / "agent", config, progress=False)
+    curves = pl.read_csv(tmp_path / "agent" / "curves.csv")
+    assert curves["halted"].sum() == len(curves) and (curves["reward"] == 0).all()
+    with pytest.raises(ConfigError, match="ensemble"):
+        train_agent(root / "wm", path, tmp_path / "single", config, progress=False)
+
+
+def test_transfer_check_runs_dream_against_field(data):
+    root, path, fills = data
+    from dreamfill.agents.transfer import transfer_check
+
+    out = root / "agent-transfer"
+    config = AgentConfig(episodes=2, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
+                         field_fillings=0)  # fmt: skip
+    train_agent(root / "wm", path, out, config, progress=False)
+    r = transfer_check(out / "last", path, "gravel-0-64", n=2, repeats=1, dream_episodes=2)
+    assert r["field"]["mass"] > 0 and len(r["field"]["outcomes"]) == 2
+    for key in ("dream_closed_loop", "dream_replaying_field", "field_replaying_dream"):
+        assert np.isfinite(r[key]["mass"]) and r[key]["loading_time"] > 0, key
+    assert r["training_dream"]["loading_time"] > 0

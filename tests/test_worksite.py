@@ -127,3 +127,24 @@ def test_simulate_fills_cut_at_phase_boundaries(tmp_path):
     assert set(back["material"].unique()) == {"gravel-0-64"}
     with pytest.raises(UserError, match="exists already"):
         simulate_fills(config, tmp_path / "val.parquet", progress=False)
+
+
+def test_exploring_operators_vary_their_fillings(tmp_path):
+    """explore = 1: every filling's digging parameters drawn anew — quick light fillings
+    beside the operator's slow heavy ones; explore = 0 leaves the operator as catalogued."""
+    base = dict(machine="L576", operator="op-b", material="gravel-16-32", n=8, faces=4, seed=3)
+    plain = simulate_fills(FillsConfig(**base), tmp_path / "plain.parquet", progress=False)
+    again = simulate_fills(FillsConfig(**base, explore=0.0), tmp_path / "again.parquet",
+                           progress=False)  # fmt: skip
+    assert plain.equals(again)
+    wild = simulate_fills(FillsConfig(**base, explore=1.0), tmp_path / "wild.parquet",
+                          progress=False)  # fmt: skip
+
+    def per(f):
+        return f.group_by("fill_id").agg(pl.col("duration").first(), pl.col("mass").first())
+
+    p, w = per(plain), per(wild)
+    assert w["duration"].min() < 0.6 * p["duration"].min()
+    assert w["mass"].min() < 0.7 * p["mass"].min()
+    with pytest.raises(Exception, match="explore"):
+        simulate_fills(FillsConfig(**base, explore=1.5), tmp_path / "x.parquet", progress=False)

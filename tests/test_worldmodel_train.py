@@ -296,3 +296,42 @@ def test_multi_step_loss_trains_on_free_runs_and_resumes_exactly(fills, tmp_path
     assert values == 8 * 8 * 6 and torch.isfinite(nll)
     with pytest.raises(ConfigError, match="multi_step"):
         TrainConfig(multi_step=-1)
+
+
+def test_dream_mass_loss_changes_training_and_resumes_exactly(fills, tmp_path):
+    _changes_training_and_resumes_exactly(fills, tmp_path, dream_mass=1.0)
+    with pytest.raises(ConfigError, match="dream_mass"):
+        TrainConfig(dream_mass=-1.0)
+
+
+def test_dream_final_states_are_the_free_run_the_dream_makes(fills):
+    """The state where the dream's free run (primed on 10 %, then on its own mixture means)
+    reaches a filling's last sample, against the model stepped by hand; and not the
+    teacher-forced state."""
+    from dreamfill.dataset import Normalizer, Sequences
+    from dreamfill.signals import prime_length
+    from dreamfill.worldmodel.model import MASS_INDEX, marginal
+    from dreamfill.worldmodel.rollout import mixture_mean
+    from dreamfill.worldmodel.train import dream_final_states
+
+    torch.manual_seed(0)
+    model = WorldModel(TINY).eval()
+    norm = Normalizer.fit(fills)
+    seqs = Sequences(fills, norm, keep_raw=False)
+    coding = norm.obs_coding(False, torch.device("cpu"))
+    got = dream_final_states(model, seqs, coding, torch.device("cpu"), chunk=7)
+    batch = seqs.batch([3])
+    inputs, last = batch.inputs[0], int(batch.last[0])
+    p = prime_length(int(batch.mask.sum()) + 1)
+    with torch.no_grad():
+        state = (torch.zeros(1, 1, TINY.hidden_size), torch.zeros(1, 1, TINY.hidden_size))
+        x = None
+        for t in range(last + 1):
+            if t < p:
+                x = inputs[t, :MASS_INDEX][None]
+            else:
+                x = mixture_mean(marginal(mix, slice(0, MASS_INDEX)))  # noqa: F821
+            mix, state = model.step(torch.cat([x, inputs[t, MASS_INDEX:][None]], 1), state)
+        _, (h_tf, _) = model.lstm(inputs[: last + 1][None])
+    torch.testing.assert_close(got[3], state[0][0, 0], atol=1e-5, rtol=1e-5)
+    assert (got[3] - h_tf[0, 0]).abs().max() > 1e-3

@@ -33,7 +33,7 @@ from dreamfill.agents.fieldrun import FieldResult, run_fillings
 from dreamfill.agents.wm import WMController, evaluate_in_dream, load_wm_controller
 from dreamfill.controller import EntryProgram
 from dreamfill.dream.core import Dreamer
-from dreamfill.dream.env import make_dreamer
+from dreamfill.dream.priming import PrimingSet
 from dreamfill.logs.fills import FILLS_SCHEMA
 from dreamfill.signals import ACTION_REPEAT, ACTIONS, DT, OBSERVATIONS, T_LOAD_MAX, W1
 
@@ -59,6 +59,18 @@ class ReplayCommands:
         step = np.maximum(carry - self.entry.ticks, 0) // self.hold
         a = np.stack([c[min(int(j), len(c) - 1)] for c, j in zip(self.commands, step, strict=True)])
         return carry + 1, a
+
+
+def field_priming(res: FieldResult, kept: np.ndarray, ticks: int, normalizer) -> PrimingSet:
+    """The first `ticks` field samples of the fillings `kept` as the dream's priming set (no
+    data-against-model check: a policy's fillings may well look unlike the operators')."""
+    t = torch.arange(ticks, dtype=torch.float32) * DT
+    inputs = torch.stack([
+        normalizer.inputs(torch.from_numpy(res.obs[i][:ticks]),
+                          torch.from_numpy(res.act[i][:ticks]), t)
+        for i in kept])  # fmt: skip
+    return PrimingSet(inputs, np.full(len(kept), ticks), kept.astype(np.int64),
+                      tuple(f"pile-{i}" for i in kept), "<field start>")  # fmt: skip
 
 
 def field_fills(res: FieldResult, ticks: int) -> pl.DataFrame:
@@ -144,11 +156,12 @@ def transfer_check(
     table = field_fills(res, ticks)
     kept = np.unique(table["fill_id"].to_numpy())
 
+    priming = field_priming(res, kept, ticks, ctrl.normalizer)
+
     def dreams(actor, commands) -> list[dict]:
         out = []
         for r in range(repeats if kappa > 0 else 1):
-            d = make_dreamer(ctrl_world, table, kappa, ctrl.normalizer, None, None, None, "cpu",
-                             "float32", False, prime_ticks=ticks)  # fmt: skip
+            d = Dreamer(ctrl_world, ctrl.normalizer, priming, kappa, "<field start>")
             out.append(dream_from_start(d, actor, commands, seed * 1000 + r))
         return out
 

@@ -385,7 +385,7 @@ def imitate(policy: Any, z: torch.Tensor, target: torch.Tensor, epochs: int, see
             opt.zero_grad()
             loss.backward()
             opt.step()
-    return float(loss)
+    return float(loss.detach())
 
 
 class _Timer:

@@ -104,6 +104,14 @@ class TrainConfig:
     is added to the loss. The state at the start point comes from teacher forcing (detached)."""
     multi_step_weight: float = 1.0
     """Weight of the multi-step NLL (per predicted value) against the teacher-forced one."""
+    dream_mass: float = 0.0
+    """Weight of the dream's mass loss (0: off, Eq. 10 only): every training filling is also
+    run as the dream runs it — primed on its first 10 %, then free on the model's own mixture
+    means with the recorded commands (once an epoch, no gradient) — and the NLL of its weighed
+    mass from the state where that free run reaches the filling's last sample is added
+    (× mass_weight, gradient into the MDN head only). Eq. 10 teaches the mass head only on
+    teacher-forced states, but a dream reads m̂ from its own free-running state at the exit;
+    there the teacher-forced head guesses."""
     input_noise: float = 0.0
     """Std (normalised units) of Gaussian noise added to the observation inputs x_t while
     training, never to the targets: against exposure bias, the model cannot copy x_t and must
@@ -126,6 +134,7 @@ class TrainConfig:
             "input_noise": self.input_noise >= 0,
             "multi_step": self.multi_step >= 0,
             "multi_step_weight": self.multi_step_weight >= 0,
+            "dream_mass": self.dream_mass >= 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -209,6 +218,43 @@ def multi_step_nll(
         nll = nll - (mixture_log_prob(*mix_x, target) - coding.log_det()).sum()
         x = coding.next_obs(x, mixture_mean(mix_x))
     return nll, len(ok) * steps * MASS_INDEX
+
+
+@torch.no_grad()
+def dream_final_states(
+    model: WorldModel, seqs: Sequences, coding: ObsCoding, device: torch.device, chunk: int = 256
+) -> torch.Tensor:
+    """[F, H] the LSTM state where each filling's free run (the dream's: primed on its first
+    10 %, then on the model's own mixture means with the recorded commands) reaches its last
+    sample — the state a dream reads m̂ from at the exit."""
+    out = []
+    for start in range(0, len(seqs), chunk):
+        batch = seqs.batch(np.arange(start, min(start + chunk, len(seqs)))).to(device)
+        inputs, last = batch.inputs, batch.last
+        prime = torch.tensor([prime_length(int(n) + 1) for n in batch.mask.sum(1).tolist()])
+        p0 = int(prime.min())
+        packed = pack_padded_sequence(inputs, torch.full_like(prime, p0), batch_first=True,
+                                      enforce_sorted=False)  # fmt: skip
+        _, (h, c) = model.lstm(packed)
+        h, c = h[0], c[0]
+        x = inputs[:, p0 - 1, :MASS_INDEX]
+        final = torch.zeros_like(h)
+        prime = prime.to(device)
+        for t in range(p0, int(last.max()) + 1):
+            mean = mixture_mean(marginal(model.mixture(h), slice(0, MASS_INDEX)))
+            x = torch.where((t < prime)[:, None], inputs[:, t, :MASS_INDEX],
+                            coding.next_obs(x, mean))  # fmt: skip
+            h, c = model.cell(torch.cat([x, inputs[:, t, MASS_INDEX:]], 1), h, c)
+            final = torch.where((t == last)[:, None], h, final)
+        out.append(final)
+    return torch.cat(out)
+
+
+def dream_mass_nll(model: WorldModel, final: torch.Tensor, target_m: torch.Tensor) -> torch.Tensor:
+    """Summed NLL of the final masses from free-run states `final` [B, H] (gradient into the
+    MDN head only)."""
+    mix = Mixture(*(v.float() for v in marginal(model.mixture(final), MASS_INDEX)))
+    return -mixture_log_prob(*mix, target_m.unsqueeze(-1)).sum()
 
 
 def corrupt_observations(inputs: torch.Tensor, std: float, seed: int) -> torch.Tensor:
@@ -460,6 +506,7 @@ def train(
     model = WorldModel(model_config).to(dev)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     loop = {"epoch": 0, "batch": 0, "step": 0, "best_nll": math.inf, "bad_epochs": 0}
+    resumed_dream_final = dream_final = None
     history: list[dict] = []
 
     last_dir, best_dir = out / LAST, out / BEST
@@ -482,6 +529,7 @@ def train(
         if diff:
             raise CheckpointError(f"{last_dir}: resumed with another config ({'; '.join(diff)})")
         state = load_training_state(last_dir, map_location=str(dev))
+        resumed_dream_final = state.get("dream_final")
         model.load_state_dict(ckpt.model.state_dict())
         try:
             optimizer.load_state_dict(state["optimizer"])
@@ -528,6 +576,8 @@ def train(
         }
         extra = {**info, "loop": json_loop, "history": history}
         state = {"optimizer": optimizer.state_dict(), "loop": dict(loop)} if with_state else None
+        if state is not None and dream_final is not None:  # this epoch's free runs, for resume
+            state["dream_final"] = dream_final
         save_checkpoint(
             directory, model, normalizer, config, extra, training_state=state, overwrite=True
         )
@@ -553,6 +603,12 @@ def train(
     while not finished:
         epoch = loop["epoch"]
         batches = [pool[b] for b in epoch_batches(len(pool), config.batch_size, config.seed, epoch)]
+        if config.dream_mass:  # once an epoch: the batches' free runs are at most an epoch old
+            if loop["batch"] and resumed_dream_final is not None:  # resumed inside the epoch
+                dream_final = resumed_dream_final.to(dev)
+            else:
+                dream_final = dream_final_states(model, train_seqs, coding, dev)
+            resumed_dream_final = None
         if d.world > 1:  # every rank needs at least one filling of each batch
             batches = [b for b in batches if len(b) >= d.world]
         bar = tqdm(
@@ -577,6 +633,9 @@ def train(
             if config.multi_step:
                 seed = (config.seed * 1_000_003 + loop["step"]) * 1_013 + d.rank
                 ms_nll, ms_values = multi_step_nll(model, batch, coding, config.multi_step, seed)
+            if config.dream_mass:
+                rows = torch.as_tensor(index[d.rank :: d.world], device=dev)
+                dm_nll = dream_mass_nll(model, dream_final[rows], batch.target_m)
             g_nll_x, g_nll_m, g_values, g_steps, g_stop = _all_sum(
                 [nll_x.item(), nll_m.item(), values, float(batch.mask.sum()), len(stop_signal)],
                 d,
@@ -596,6 +655,9 @@ def train(
             if config.multi_step and ms_values:
                 # per predicted value of this rank's free runs (DDP averages the ranks)
                 loss = loss + config.multi_step_weight * ms_nll / ms_values
+            if config.dream_mass:
+                w = config.dream_mass * config.mass_weight
+                loss = loss + w * dm_nll * (d.world / g_values)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
