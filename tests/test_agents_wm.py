@@ -265,3 +265,17 @@ def test_transfer_check_runs_dream_against_field(data):
     for key in ("dream_closed_loop", "dream_replaying_field", "field_replaying_dream"):
         assert np.isfinite(r[key]["mass"]) and r[key]["loading_time"] > 0, key
     assert r["training_dream"]["loading_time"] > 0
+
+
+def test_select_by_the_field_evaluates_the_policy_before_ppo(data):
+    root, path, fills = data
+    out = root / "agent-field"
+    config = AgentConfig(episodes=2, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
+                         field_fillings=1, select="field")  # fmt: skip
+    train_agent(root / "wm", path, out, config, progress=False)
+    evals = pl.read_csv(out / "eval.csv")
+    assert evals["episodes"].to_list()[0] == 0 and len(evals) == 2
+    best = json.loads((out / "best" / "meta.json").read_text())
+    assert best["eval"]["field_reward"] == evals["field_reward"].max()
+    with pytest.raises(ConfigError, match="select"):
+        train_agent(root / "wm", path, root / "bad", AgentConfig(field_fillings=0, select="field"))

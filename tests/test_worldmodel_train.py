@@ -333,5 +333,14 @@ def test_dream_final_states_are_the_free_run_the_dream_makes(fills):
                 x = mixture_mean(marginal(mix, slice(0, MASS_INDEX)))  # noqa: F821
             mix, state = model.step(torch.cat([x, inputs[t, MASS_INDEX:][None]], 1), state)
         _, (h_tf, _) = model.lstm(inputs[: last + 1][None])
-    torch.testing.assert_close(got[3], state[0][0, 0], atol=1e-5, rtol=1e-5)
-    assert (got[3] - h_tf[0, 0]).abs().max() > 1e-3
+    torch.testing.assert_close(got.h[3], state[0][0, 0], atol=1e-5, rtol=1e-5)
+    assert (got.h[3] - h_tf[0, 0]).abs().max() > 1e-3
+    # stopped 30 steps early and run on with the gradient: the same mass NLL
+    from dreamfill.worldmodel.train import DreamStates, dream_mass_nll
+
+    early = dream_final_states(model, seqs, coding, torch.device("cpu"), back=30)
+    rows = list(range(5))
+    b = seqs.batch(rows)
+    whole = dream_mass_nll(model, DreamStates(*(v[rows] for v in got)), b, coding, 0)
+    tail = dream_mass_nll(model, DreamStates(*(v[rows] for v in early)), b, coding, 30)
+    torch.testing.assert_close(tail, whole, atol=1e-4, rtol=1e-4)

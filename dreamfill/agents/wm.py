@@ -10,6 +10,22 @@ N dreams each collects ceil(512 / N), so a rollout still holds about 512 transit
 update sees the paper's amount of fresh data with the paper's epochs and minibatch size: the
 same updates per transition (hence per episode) as one dream, only collected N at a time.
 
+**The start** (`AgentConfig.shared_start`, on by default): the dreams prime on exactly the
+entry program's `ticks` samples of each recorded filling — the span the runtime drives on the
+machine before the policy's first decision — so that in both places the policy first decides
+after the same span of the same kind of filling (the paper's 10 % of each filling differs
+from filling to filling, and from the machine's fixed span).
+
+**The first policy** (`AgentConfig.init_command`, `imitate` by default): the actor is first
+fitted to the recorded operators' commands (`imitation_set`, `imitate`), on z as the world
+model reads each recorded filling, as it reads the machine's samples beside the policy. From
+SB3's zero mean, no dream on the quick model ever reached the exit angle in 2 000 episodes, so
+PPO saw only zero rewards. `operator` starts from the constant median command instead.
+
+**Guard** (`AgentConfig.guard`): with a `train-wm --ensemble K` world model, the dreams
+follow member 0 (the one saved with the policy and run beside it) and the other members judge:
+`penalty` (MOPO) or `terminate` (MOReL halt), see `dreamfill.dream.env`.
+
 **Evaluation.** Every `eval_every` episodes a separate batch of dreams runs the policy without
 exploration noise (the mean action) for one episode each (mean reward, predicted mass, loading
 time), and the same policy runs on the field with the world model beside it on real
@@ -126,6 +142,11 @@ class AgentConfig:
     """λ of the `penalty` guard."""
     guard_threshold: float = 0.5
     """Disagreement (normalised units) above which the `terminate` guard halts a dream."""
+    select: str = "dream"
+    """Which evaluation picks `best/`: `dream` (the highest dream reward, the paper's way) or
+    `field` (the highest field reward on the training materials, the policy before PPO
+    included: where the dream overrates what PPO found, the machine's own test decides;
+    never the test pile)."""
     seed: int = 0
     """Seed of PPO, the dreams and the field evaluation."""
     device: str = "cpu"
@@ -523,6 +544,12 @@ def train_agent(
         raise ConfigError(
             f"init_command must be one of {INIT_COMMANDS}, got {config.init_command!r}"
         )
+    if config.select not in ("dream", "field") or (
+        config.select == "field" and not config.field_fillings
+    ):
+        raise ConfigError(
+            f"select must be 'dream' or 'field' (with field_fillings > 0), got {config.select!r}"
+        )
     if config.guard not in GUARD_NAMES:
         raise ConfigError(f"guard must be one of {GUARD_NAMES}, got {config.guard!r}")
     state: dict = {}
@@ -591,7 +618,8 @@ def train_agent(
         ppo.num_timesteps = int(state["timesteps"])
     curves = _read_csv(out / "curves.csv") if resume else []
     evals = _read_csv(out / "eval.csv") if resume else []
-    best_reward = max((e["dream_reward"] for e in evals), default=-np.inf)
+    best_key = f"{config.select}_reward"
+    best_reward = max((e.get(best_key, -np.inf) for e in evals), default=-np.inf)
     data_print = {"source": source, **fingerprint(fills)}
 
     def save(dir_: Path, with_state: bool, summary: dict) -> None:
@@ -616,11 +644,12 @@ def train_agent(
             field = evaluate_in_field(ctrl, config, materials, seed, config.w1)
             row |= {f"field_{k}": v for k, v in field.items()}
         evals.append(row)
-        for k, v in row.items():
-            ppo.logger.record(f"eval/{k}", v)
+        if getattr(ppo, "_logger", None) is not None:  # none before learn (the start's eval)
+            for k, v in row.items():
+                ppo.logger.record(f"eval/{k}", v)
         save(last_dir, True, row)
-        if row["dream_reward"] > best_reward:
-            best_reward = row["dream_reward"]
+        if row.get(best_key, -np.inf) > best_reward:
+            best_reward = row[best_key]
             save(best_dir, False, row)
         savedmodel.write_text_atomic(out / "curves.csv", savedmodel.csv_text(curves))
         savedmodel.write_text_atomic(out / "eval.csv", savedmodel.csv_text(evals))
@@ -672,6 +701,8 @@ def train_agent(
                     return False
             return True
 
+    if config.select == "field" and not evals:
+        evaluate()  # the imitated policy before PPO: a candidate like every later one
     if done_eps < config.episodes:
         timer._mark = time.perf_counter()
         ppo.learn(total_timesteps=10**12, callback=Episodes(), reset_num_timesteps=not resume,

@@ -36,7 +36,10 @@ def register(app: typer.Typer) -> None:
 
     @app.command("train-wm")
     def train_wm(
-        data: Annotated[Path, typer.Option(help="fills Parquet file to learn from")],
+        data: Annotated[
+            list[Path],
+            typer.Option(help="fills Parquet file to learn from (repeat to learn from several)"),
+        ],
         out: Annotated[Path, typer.Option(help="run directory (best/, last/, tensorboard/)")],
         preset: str = typer.Option(
             None,
@@ -76,7 +79,13 @@ def register(app: typer.Typer) -> None:
             load_checkpoint,
         )
         from dreamfill.worldmodel.presets import load_preset, preset_toml
-        from dreamfill.worldmodel.train import TrainConfig, resolve_device, train, train_ensemble
+        from dreamfill.worldmodel.train import (
+            TrainConfig,
+            combine_fills,
+            resolve_device,
+            train,
+            train_ensemble,
+        )
 
         check_out_dir(out)
         resolve_device(device)  # a clear error before any data is read
@@ -111,13 +120,13 @@ def register(app: typer.Typer) -> None:
         train_cfg = dataclasses.replace(
             train_cfg, **{k: v for k, v in overrides.items() if v is not None}
         )
-        fills = read_fills(data)
+        fills = combine_fills([read_fills(path) for path in data])
         rank0 = int(os.environ.get("RANK", "0")) == 0
         common = dict(
             resume=resume,
             device=device,
             max_batches=max_batches,
-            source=str(data),
+            source=" + ".join(str(path) for path in data),
             log=typer.echo if rank0 else (lambda *_: None),
             extra={"preset": preset_name},
         )

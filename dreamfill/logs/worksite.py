@@ -439,6 +439,19 @@ EXPLORE_RANGES: dict[str, tuple[float, float]] = {
 wide enough to curl back after 1 s or dig for 12 s, at any throttle."""
 
 
+EXPLORE_PLAN: tuple[tuple[str, str], ...] = (
+    ("sand-0-4", "op-a"),
+    ("gravel-3-10", "op-b"),
+    ("gravel-8-16", "op-c"),
+    ("gravel-16-32", "op-a"),
+    ("gravel-32-63", "op-b"),
+    ("blasted-rock-0-400", "op-c"),
+)
+"""(material, operator) of the exploring fills sets that go beside the quick worksite's
+fillings (site 1's materials and operators, on the L576; one `simulate fills --explore 1`
+each): the world model's data for the `dream` preset (`dreamfill.worldmodel.presets`)."""
+
+
 def explore_overrides(rng: np.random.Generator) -> dict[str, float]:
     """One exploring filling's operator parameters, drawn uniformly from EXPLORE_RANGES."""
     return {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in EXPLORE_RANGES.items()}

@@ -24,6 +24,8 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
     "quick": ModelConfig(hidden_size=64, n_mixtures=3),
     # The paper's architecture; what differs is in TRAIN_PRESETS["dreamfill"].
     "dreamfill": ModelConfig(hidden_size=512, n_mixtures=3),
+    # quick's size; what differs is in TRAIN_PRESETS["dream"].
+    "dream": ModelConfig(hidden_size=64, n_mixtures=3),
 }
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(batch_size=64, lr=1e-3, max_epochs=100, patience=10),
@@ -43,6 +45,14 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # 1.23 / 1.37, mass MAPE 6.3 %, but h = 1 3–4× worse, counterfactual mass Spearman −0.27
     # and disagreement 41 %). No candidate met the issue's counterfactual targets.
     "dreamfill": TrainConfig(batch_size=64, lr=1e-3, max_epochs=100, patience=10, filter=False),
+    # The quick model for a dream an agent can trust (issue 10's end-to-end check), trained on
+    # the worksite's fillings plus exploring operators' (`logs.worksite.EXPLORE_PLAN`: the
+    # quick fillings' shortest is 6.2 s, so no dream knew what a quick curl-back weighs) and on
+    # all of them (filter off: the light ones are what a bad command costs), with the dream's
+    # mass loss (the mass head also trained on the dream's own free-run states, where a dream
+    # reads m̂). Measured figures: the README's "A dream an agent can trust".
+    "dream": TrainConfig(batch_size=16, lr=3e-3, max_epochs=40, patience=6, mass_weight=100.0,
+                         filter=False, dream_mass=1.0),  # fmt: skip
 }
 
 

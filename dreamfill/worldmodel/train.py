@@ -19,6 +19,7 @@ import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import polars as pl
@@ -112,6 +113,10 @@ class TrainConfig:
     (× mass_weight, gradient into the MDN head only). Eq. 10 teaches the mass head only on
     teacher-forced states, but a dream reads m̂ from its own free-running state at the exit;
     there the teacher-forced head guesses."""
+    dream_mass_steps: int = 0
+    """Steps at the end of the dream's mass loss's free runs that carry the gradient into the
+    LSTM (0: the MDN head only), so that the model learns to keep what entered the bucket in
+    its own free-running state."""
     input_noise: float = 0.0
     """Std (normalised units) of Gaussian noise added to the observation inputs x_t while
     training, never to the targets: against exposure bias, the model cannot copy x_t and must
@@ -135,6 +140,7 @@ class TrainConfig:
             "multi_step": self.multi_step >= 0,
             "multi_step_weight": self.multi_step_weight >= 0,
             "dream_mass": self.dream_mass >= 0,
+            "dream_mass_steps": self.dream_mass_steps >= 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -220,14 +226,28 @@ def multi_step_nll(
     return nll, len(ok) * steps * MASS_INDEX
 
 
+class DreamStates(NamedTuple):
+    """Where each training filling's free run (the dream's) stands `back` steps before its
+    last sample: the LSTM state and the model's x̂ there (the input of the next step)."""
+
+    h: torch.Tensor
+    """[F, H]"""
+    c: torch.Tensor
+    """[F, H]"""
+    x: torch.Tensor
+    """[F, 6] normalised x̂ fed at the next step."""
+
+
 @torch.no_grad()
 def dream_final_states(
-    model: WorldModel, seqs: Sequences, coding: ObsCoding, device: torch.device, chunk: int = 256
-) -> torch.Tensor:
-    """[F, H] the LSTM state where each filling's free run (the dream's: primed on its first
-    10 %, then on the model's own mixture means with the recorded commands) reaches its last
-    sample — the state a dream reads m̂ from at the exit."""
-    out = []
+    model: WorldModel, seqs: Sequences, coding: ObsCoding, device: torch.device,
+    chunk: int = 512, back: int = 0,
+) -> DreamStates:  # fmt: skip
+    """Each filling's free run (the dream's: primed on its first 10 %, then on the model's own
+    mixture means with the recorded commands), stopped `back` steps before the state where it
+    reaches its last sample (back = 0: that state, the one a dream reads m̂ from at the exit;
+    `x` is then unused)."""
+    hs, cs, xs = [], [], []
     for start in range(0, len(seqs), chunk):
         batch = seqs.batch(np.arange(start, min(start + chunk, len(seqs)))).to(device)
         inputs, last = batch.inputs, batch.last
@@ -238,23 +258,51 @@ def dream_final_states(
         _, (h, c) = model.lstm(packed)
         h, c = h[0], c[0]
         x = inputs[:, p0 - 1, :MASS_INDEX]
-        final = torch.zeros_like(h)
+        stop = (last - back).clamp(min=p0 - 1)
+        keep_h, keep_c, keep_x = h.clone(), c.clone(), x.clone()
         prime = prime.to(device)
-        for t in range(p0, int(last.max()) + 1):
+        end = inputs.shape[1] - 1
+        for t in range(p0, int(stop.max()) + 2):
             mean = mixture_mean(marginal(model.mixture(h), slice(0, MASS_INDEX)))
-            x = torch.where((t < prime)[:, None], inputs[:, t, :MASS_INDEX],
+            x = torch.where((t < prime)[:, None], inputs[:, min(t, end), :MASS_INDEX],
                             coding.next_obs(x, mean))  # fmt: skip
+            here = (t == stop + 1)[:, None]  # the state after reading stop, x̂ at stop + 1
+            keep_x = torch.where(here, x, keep_x)
+            if t > int(stop.max()):
+                break
             h, c = model.cell(torch.cat([x, inputs[:, t, MASS_INDEX:]], 1), h, c)
-            final = torch.where((t == last)[:, None], h, final)
-        out.append(final)
-    return torch.cat(out)
+            done = (t == stop)[:, None]
+            keep_h, keep_c = torch.where(done, h, keep_h), torch.where(done, c, keep_c)
+        hs.append(keep_h)
+        cs.append(keep_c)
+        xs.append(keep_x)
+    return DreamStates(torch.cat(hs), torch.cat(cs), torch.cat(xs))
 
 
-def dream_mass_nll(model: WorldModel, final: torch.Tensor, target_m: torch.Tensor) -> torch.Tensor:
-    """Summed NLL of the final masses from free-run states `final` [B, H] (gradient into the
-    MDN head only)."""
-    mix = Mixture(*(v.float() for v in marginal(model.mixture(final), MASS_INDEX)))
-    return -mixture_log_prob(*mix, target_m.unsqueeze(-1)).sum()
+def dream_mass_nll(
+    model: WorldModel, start: DreamStates, batch: Batch, coding: ObsCoding, back: int
+) -> torch.Tensor:
+    """Summed NLL of the batch's final masses where their free runs reach the last sample,
+    from `start` (their states `back` steps before): the last `back` steps of the free run
+    carry the gradient into the LSTM, the head reads the end (back = 0: the head only)."""
+    h, c, x = start
+    if back:
+        last = batch.last
+        rows = torch.arange(len(last), device=last.device)
+        first = (last - back + 1).clamp(min=0)
+        final = h
+        for j in range(back):
+            t = first + j
+            live = (t <= last)[:, None]
+            if j:
+                mean = mixture_mean(marginal(model.mixture(h), slice(0, MASS_INDEX)))
+                x = coding.next_obs(x, mean)
+            h, c = model.cell(torch.cat([x, batch.inputs[rows, t.clamp(max=last), MASS_INDEX:]],
+                                        1), h, c)  # fmt: skip
+            final = torch.where(live, h, final)
+        h = final
+    mix = Mixture(*(v.float() for v in marginal(model.mixture(h), MASS_INDEX)))
+    return -mixture_log_prob(*mix, batch.target_m.unsqueeze(-1)).sum()
 
 
 def corrupt_observations(inputs: torch.Tensor, std: float, seed: int) -> torch.Tensor:
@@ -430,6 +478,19 @@ def _config_diff(a: dict, b: dict) -> list[str]:
     ]
 
 
+def combine_fills(tables: list[pl.DataFrame]) -> pl.DataFrame:
+    """Several fills tables as one (e.g. the worksite's and an exploring operators' set): each
+    table's fill ids shifted past the previous tables', rows in order."""
+    if not tables:
+        raise ConfigError("no fills table to combine")
+    out, offset = [], 0
+    for table in tables:
+        ids = table["fill_id"]
+        out.append(table.with_columns(pl.col("fill_id") - int(ids.min()) + offset))
+        offset += int(ids.max()) - int(ids.min()) + 1
+    return pl.concat(out, how="vertical_relaxed") if len(out) > 1 else out[0]
+
+
 def prepare_data(
     fills: pl.DataFrame, config: TrainConfig
 ) -> tuple[pl.DataFrame, pl.DataFrame, Normalizer, dict]:
@@ -577,7 +638,7 @@ def train(
         extra = {**info, "loop": json_loop, "history": history}
         state = {"optimizer": optimizer.state_dict(), "loop": dict(loop)} if with_state else None
         if state is not None and dream_final is not None:  # this epoch's free runs, for resume
-            state["dream_final"] = dream_final
+            state["dream_final"] = list(dream_final)
         save_checkpoint(
             directory, model, normalizer, config, extra, training_state=state, overwrite=True
         )
@@ -605,9 +666,10 @@ def train(
         batches = [pool[b] for b in epoch_batches(len(pool), config.batch_size, config.seed, epoch)]
         if config.dream_mass:  # once an epoch: the batches' free runs are at most an epoch old
             if loop["batch"] and resumed_dream_final is not None:  # resumed inside the epoch
-                dream_final = resumed_dream_final.to(dev)
+                dream_final = DreamStates(*(v.to(dev) for v in resumed_dream_final))
             else:
-                dream_final = dream_final_states(model, train_seqs, coding, dev)
+                back = config.dream_mass_steps
+                dream_final = dream_final_states(model, train_seqs, coding, dev, back=back)
             resumed_dream_final = None
         if d.world > 1:  # every rank needs at least one filling of each batch
             batches = [b for b in batches if len(b) >= d.world]
@@ -635,7 +697,8 @@ def train(
                 ms_nll, ms_values = multi_step_nll(model, batch, coding, config.multi_step, seed)
             if config.dream_mass:
                 rows = torch.as_tensor(index[d.rank :: d.world], device=dev)
-                dm_nll = dream_mass_nll(model, dream_final[rows], batch.target_m)
+                start = DreamStates(*(v[rows] for v in dream_final))
+                dm_nll = dream_mass_nll(model, start, batch, coding, config.dream_mass_steps)
             g_nll_x, g_nll_m, g_values, g_steps, g_stop = _all_sum(
                 [nll_x.item(), nll_m.item(), values, float(batch.mask.sum()), len(stop_signal)],
                 d,
