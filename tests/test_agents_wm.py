@@ -112,13 +112,17 @@ def test_world_model_beside_the_policy_reads_the_filling_as_the_dream_primes(dat
     state at hand-over is the dream's primed state of that filling."""
     root, path, fills = data
     env = BatchedDreamEnv(1, root / "wm", path, seed=0)
-    dreamer = env.dreamer
-    i = 0
+    controller_reads_like_the_dream_primes(root, fills, env.dreamer, 0)
+
+
+def controller_reads_like_the_dream_primes(root, fills, dreamer, i):
+    """The controller's (h, c) after reading dream i's priming samples (its entry program:
+    that filling's own commands) equal the dream's primed state."""
+    from dreamfill.worldmodel.checkpoint import load_checkpoint
+
     p = int(dreamer.priming.lengths[i])
     obs, act = recorded(fills, int(dreamer.priming.fill_ids[i]))
     dreamer._prime(np.array([i]))
-    from dreamfill.worldmodel.checkpoint import load_checkpoint
-
     ck = load_checkpoint(root / "wm")
     ctrl = WMController(ck.model, ck.normalizer, make_actor(6 + 16), EntryProgram(act[:p]))
     carry = ctrl.initial(1)
@@ -185,17 +189,7 @@ def test_shared_start_primes_the_dream_on_the_entry_span(data):
     assert (dreamer.priming.lengths == p).all()
     env.reset()
     assert all(info["loading_time"] == pytest.approx(p * 0.015) for info in env.reset_infos)
-    i = 1
-    obs, act = recorded(fills, int(dreamer.priming.fill_ids[i]))
-    dreamer._prime(np.array([i]))
-    from dreamfill.worldmodel.checkpoint import load_checkpoint
-
-    ck = load_checkpoint(root / "wm")
-    ctrl = WMController(ck.model, ck.normalizer, make_actor(6 + 16), EntryProgram(act[:p]))
-    carry = ctrl.initial(1)
-    for o in obs[:p]:
-        carry, _ = ctrl.act(carry, o[None].astype(np.float32))
-    torch.testing.assert_close(carry.h[0], dreamer._cache_h[i], atol=1e-5, rtol=1e-5)
+    controller_reads_like_the_dream_primes(root, fills, dreamer, 1)
     with pytest.raises(ConfigError, match="longer than"):
         BatchedDreamEnv(1, root / "wm", path, prime_ticks=10**6)
 

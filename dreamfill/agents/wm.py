@@ -162,6 +162,19 @@ class AgentConfig:
                 "guard_threshold": self.guard_threshold}  # fmt: skip
 
 
+AGENT_PRESETS: dict[str, AgentConfig] = {
+    # The paper's 30 000 episodes; best/ by the dream's reward.
+    "paper": AgentConfig(),
+    # The quick pipeline's (issue 10's end-to-end check, `dream` world-model preset): 3 000
+    # episodes (about 1.5 min on one shared core), the field on the training piles every
+    # 1 000 and before PPO; best/ by that field evaluation. On field v2 PPO still finds a
+    # quick curl-back that the dream overrates (7.0 t promised, 3.5 t weighed), so best/ is
+    # the imitated policy; last/ is PPO's.
+    "quick": AgentConfig(episodes=3000, eval_every=1000, field_fillings=6, select="field"),
+}
+"""Named agent configurations (the pipeline's presets point here)."""
+
+
 # --------------------------------------------------------------------------- the controller
 
 
