@@ -590,10 +590,10 @@ def train(
         if diff:
             raise CheckpointError(f"{last_dir}: resumed with another config ({'; '.join(diff)})")
         state = load_training_state(last_dir, map_location=str(dev))
-        resumed_dream_final = state.get("dream_final")
         model.load_state_dict(ckpt.model.state_dict())
         try:
             optimizer.load_state_dict(state["optimizer"])
+            resumed_dream_final = state["dream_final"] if "dream_final" in state else None
             loop = {k: state["loop"][k] for k in loop}
             if not all(
                 isinstance(v, int | float) and not isinstance(v, bool) for v in loop.values()
