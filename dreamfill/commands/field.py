@@ -53,7 +53,9 @@ def register(app: typer.Typer) -> None:
                            progress=True)  # fmt: skip
         typer.echo(format_table(result))
         if json_path is not None:
-            write_json_atomic(json_path, result)
+            from dreamfill.field import FIELD_VERSION
+
+            write_json_atomic(json_path, {"field_version": FIELD_VERSION, **result})
             typer.echo(f"wrote {json_path}")
 
     @field_app.command("optimum")
@@ -116,7 +118,9 @@ def register(app: typer.Typer) -> None:
         )
         result = optimum(config, progress=True)
         typer.echo(format_table(result))
-        write_json_atomic(json_path, result)
+        from dreamfill.field import FIELD_VERSION
+
+        write_json_atomic(json_path, {"field_version": FIELD_VERSION, **result})
         typer.echo(f"wrote {json_path}")
         names = [m.name for m in resolved]
         shown = config.transfer_source if config.transfer_source in names else names[0]
