@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from dreamfill.commands import agents, deploy, field, logs, worldmodel
+from dreamfill.commands import agents, deploy, experiments, field, logs, worldmodel
 from dreamfill.errors import UserError
 
 app = typer.Typer(
@@ -46,7 +46,7 @@ def _root(
         os.environ[ALLOW_RANGE_ENV] = text
 
 
-for stage in (field, logs, worldmodel, agents, deploy):
+for stage in (field, logs, worldmodel, agents, deploy, experiments):
     stage.register(app)
 
 

@@ -1,0 +1,165 @@
+"""The dream test: the field test's controllers inside the dream, primed on one pile.
+
+The paper's conclusion proposes testing controllers without a machine: here every controller
+drives the same dreams — the same recorded fillings of the chosen material as priming, the same
+sampling noise — through the same rules as on the machine: its carry reads the priming samples
+first (as the runtime's entry program lets it read them), then it acts at every 15 ms sample,
+its command held for its `hold` ticks, until x̂ reaches the exit tilt angle (filled) or the
+22.5 s limit (truncated). The dream has no "stuck": a dream that never exits is truncated.
+`compare` puts dream and field side by side: the rank correlation (Spearman) of the
+controllers' mean mass, loading time and reward in the two.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dreamfill.controller import select_rows
+from dreamfill.errors import UserError
+from dreamfill.experiments.fieldtest import OPERATOR, MODEL_CONTROLLERS, load_controllers
+from dreamfill.savedmodel import write_json_atomic
+from dreamfill.signals import DT
+from dreamfill.table1 import TABLE1
+
+
+@dataclass(frozen=True)
+class DreamTestConfig:
+    """A dream test on one material."""
+
+    controllers: tuple[str, ...] = (OPERATOR, *MODEL_CONTROLLERS)
+    """Controller names, as in the field test."""
+    material: str = "gravel-0-64"
+    """Material whose recorded fillings prime the dreams."""
+    dreams: int = 32
+    """Dreams per controller (the same priming fillings and noise for every controller)."""
+    kappa: float = TABLE1.tau
+    """Dream temperature κ."""
+    operator: str = "op-a"
+    """The expert behind the name `operator`."""
+    seed: int = 0
+    """Seed of the priming choice and of the sampling noise."""
+
+
+def pick_data(data: list[Path], material: str) -> Path:
+    """The first fills file holding fillings of `material`."""
+    import polars as pl
+
+    for path in data:
+        if Path(path).is_file():
+            hit = pl.scan_parquet(path).filter(pl.col("material") == material).head(1).collect()
+            if hit.height:
+                return Path(path)
+    raise UserError(
+        f"no fillings of material {material!r} in {[str(p) for p in data]} to prime the dream on"
+    )
+
+
+def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int) -> dict:
+    """One controller on the dreams primed on `fills`: mass [kg], time [s], filled, per dream."""
+    import torch
+
+    from dreamfill.dream.core import K_MAX
+
+    n = len(fills)
+    gen = torch.Generator(device=dreamer.device).manual_seed(seed)
+    dream = dreamer.start(fills, dreamer.noise(1, n, gen))
+    norm = dreamer.normalizer
+    carry = controller.initial(n)
+    lengths = dreamer.priming.lengths[fills]
+    primed = dreamer.priming.inputs[torch.from_numpy(fills)]
+    for t in range(int(lengths.max())):  # the controller reads the priming samples
+        obs = norm.decode_obs(primed[:, t, :6]).cpu().numpy().astype(np.float32)
+        new, _ = controller.act(carry, obs)
+        carry = select_rows(t < lengths, new, carry)
+    hold = max(int(getattr(controller, "hold", 1)), 1)
+    held = np.zeros((n, 3), dtype=np.float32)
+    done = np.zeros(n, dtype=bool)
+    filled = np.zeros(n, dtype=bool)
+    for tick in range(K_MAX):
+        obs = norm.decode_obs(dream.x).cpu().numpy().astype(np.float32)
+        carry, action = controller.act(carry, obs)
+        action = np.asarray(action.detach().cpu() if hasattr(action, "detach") else action)
+        if tick % hold == 0:
+            held = np.clip(np.nan_to_num(action.astype(np.float32)), [-1, -1, 0], [1, 1, 1])
+        dream, exited, limited = dreamer.act(
+            dream, torch.from_numpy(held).to(dreamer.device), dreamer.noise(1, n, gen), 1
+        )
+        filled |= exited.cpu().numpy() & ~done
+        done |= (exited | limited).cpu().numpy()
+        if done.all() or int(dream.k.min()) >= K_MAX:
+            break
+    return {
+        "mass": dreamer.mass_kg(dream),
+        "time": dream.k.cpu().numpy().astype(np.float64) * DT,
+        "filled": filled,
+    }
+
+
+def summarize(run: dict, w1: float = TABLE1.w1) -> dict:
+    r = np.minimum(run["mass"] / w1, 1.0) * run["filled"]
+    return {
+        "dreams": len(run["mass"]),
+        "successes": int(run["filled"].sum()),
+        "mass_mean": float(run["mass"].mean()),
+        "mass_std": float(run["mass"].std()),
+        "time_mean": float(run["time"].mean()),
+        "time_std": float(run["time"].std()),
+        "reward_mean": float(r.mean()),
+    }
+
+
+def dream_test(config: DreamTestConfig, models: Path, data: list[Path], out: Path,
+               world_model: Path | None = None, progress: bool = True) -> dict:  # fmt: skip
+    """Run the controllers in the dream primed on `config.material`; write `out/results.json`."""
+    from tqdm import tqdm
+
+    from dreamfill.dream.core import Dreamer, load_world
+    from dreamfill.dream.priming import build_priming_set
+    from dreamfill.errors import CheckpointError
+    from dreamfill.savedmodel import find_model
+
+    if config.dreams < 1:
+        raise UserError(f"--dreams {config.dreams}: expected at least one dream")
+    try:
+        world_dir = Path(world_model) if world_model else find_model(models, "world_model")
+    except CheckpointError as err:
+        raise UserError(f"--models {models}: no world model to dream with ({err})") from err
+    ctrls = load_controllers(config.controllers, models, config.operator, config.seed)
+    source = pick_data(data, config.material)
+    worlds, norm, name = load_world(world_dir, device="cpu")
+    priming = build_priming_set(source, norm, material=config.material)
+    dreamer = Dreamer(worlds, norm, priming, config.kappa, name)
+    rng = np.random.default_rng([config.seed, 0xD7])
+    fills = rng.integers(len(priming), size=config.dreams)
+    results = {}
+    for cname, ctrl in tqdm(ctrls.items(), desc=f"dream test {config.material}",
+                            unit="controller", disable=not progress):  # fmt: skip
+        results[cname] = summarize(run_in_dream(ctrl, dreamer, fills, config.seed))
+    doc = {"config": config.__dict__ | {"controllers": list(config.controllers)},
+           "world_model": str(world_dir), "priming": str(source),
+           "priming_fill_ids": priming.fill_ids[fills].tolist(), "controllers": results}  # fmt: skip
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "results.json", doc)
+    return doc
+
+
+def compare(dream: dict, field: dict, w1: float = TABLE1.w1) -> dict:
+    """How well the dream ranks the controllers: Spearman of dream and field means."""
+    from dreamfill.dream.fidelity import spearman
+
+    names = [n for n in dream if n in field]
+
+    def field_reward(r: dict) -> float:
+        return float(np.mean(np.minimum(np.asarray(r["mass"]) / w1, 1.0) * np.asarray(r["success"])))
+
+    out = {"controllers": names}
+    for key, f in (("mass", lambda r: r["mass_mean"]), ("time", lambda r: r["time_mean"])):
+        out[f"{key}_spearman"] = spearman([dream[n][f"{key}_mean"] for n in names],
+                                          [f(field[n]) for n in names])  # fmt: skip
+    out["reward_spearman"] = spearman([dream[n]["reward_mean"] for n in names],
+                                      [field_reward(field[n]) for n in names])  # fmt: skip
+    return out

@@ -1,0 +1,205 @@
+"""`dreamfill pipeline`: every stage in order, from the worksite recordings to the report.
+
+Stages (each a `stages.Stage`, skipped when its stamp matches; see `stages`):
+worksite → label → validation → imitation → world_model → eval_wm → wm_controller → baseline →
+baseline_rl → field_test_<material> … → dream_test_<material> … → report.
+
+The run directory's layout (the contract other tools rely on)::
+
+    DIR/worksite/                       logs, pile records, truth
+    DIR/data/{fills,validation,imitation}.parquet
+    DIR/models/{world_model,wm_controller,baseline,baseline_rl}/
+    DIR/eval_wm/metrics.json
+    DIR/field_test/<material>/          results.json, fillings.csv, fig14.png, fig15.png
+    DIR/dream_test/<material>/results.json
+    DIR/report.md, DIR/results.json     (timings per stage included)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+from dreamfill.experiments.presets import PipelinePreset
+from dreamfill.experiments.stages import Stage, StageRun, run_stage
+from dreamfill.savedmodel import write_json_atomic
+
+
+def _worksite(configs, out: Path, jobs: int) -> None:
+    from dreamfill.logs.worksite import simulate_worksite
+
+    out.mkdir(parents=True, exist_ok=True)
+    if jobs > 1 and len(configs) > 1:
+        # Sessions are independent (each has its own seed): one process per session gives
+        # the same files as one after another.
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(min(jobs, len(configs)), mp_context=ctx) as pool:
+            for f in [pool.submit(simulate_worksite, c, out) for c in configs]:
+                f.result()
+    else:
+        for c in configs:
+            simulate_worksite(c, out)
+
+
+def _label(worksite: Path, out: Path) -> None:
+    import polars as pl
+
+    from dreamfill.logs.label import LabelConfig, label_logs, read_pile_records
+    from dreamfill.logs.log import log_files
+
+    records = pl.concat([read_pile_records(f) for f in sorted(worksite.glob("piles-*"))])
+    stats = label_logs(log_files([worksite / "logs"]), out, LabelConfig(), records)
+    write_json_atomic(out.with_suffix(".label.json"), {
+        "fillings": stats.fillings, "rows": stats.rows, "no_weighing": stats.no_weighing,
+        "too_long": stats.too_long, "empty": stats.empty, "gaps": stats.gaps,
+    })  # fmt: skip
+
+
+def _world_model(preset: PipelinePreset, data: Path, out: Path, resume: bool) -> None:
+    from dreamfill.logs.fills import read_fills
+    from dreamfill.worldmodel.presets import load_preset, preset_toml
+    from dreamfill.worldmodel.train import train
+
+    model_cfg, train_cfg = load_preset(preset.world_model)
+    if preset.world_model_epochs is not None:
+        train_cfg = dataclasses.replace(train_cfg, max_epochs=preset.world_model_epochs)
+    train(read_fills(data), model_cfg, train_cfg, out, resume=resume, source=str(data),
+          extra={"preset": str(preset.world_model)})  # fmt: skip
+    (out / "preset.toml").write_text(preset_toml(model_cfg, train_cfg))
+
+
+def _eval_wm(model: Path, data: Path, out: Path) -> None:
+    """eval-wm's horizons and mass MAPE (no counterfactual) on the validation set."""
+    import polars as pl
+    import torch
+
+    from dreamfill.dataset import Sequences, filter_fills
+    from dreamfill.worldmodel.checkpoint import check_data_signals, load_checkpoint
+    from dreamfill.worldmodel.evaluate import (
+        WARMUP,
+        EvalConfig,
+        metrics,
+        plot_horizons,
+        plot_mass,
+        rollouts,
+    )
+
+    ckpt = load_checkpoint(model)
+    fills, _ = filter_fills(check_data_signals(ckpt, data))
+    short = fills.group_by("fill_id").len().filter(pl.col("len") < WARMUP + 2)["fill_id"]
+    fills = fills.filter(~pl.col("fill_id").is_in(short.implode()))
+    seqs = Sequences(fills, ckpt.normalizer)
+    with torch.inference_mode():
+        result = rollouts(ckpt.model, seqs, EvalConfig())
+    m = metrics(seqs, result)
+    out.mkdir(parents=True, exist_ok=True)
+    plot_horizons(seqs, result, 0, out / "horizons.png")
+    plot_mass(m, out / "mass.png")
+    write_json_atomic(out / "metrics.json", m)
+
+
+def _field_test(preset, material, models, out):
+    from dreamfill.experiments.fieldtest import FieldTestConfig, field_test
+
+    config = FieldTestConfig(trials=preset.trials, material=material, machine=preset.machine,
+                             operator=preset.operator, seed=preset.seed)  # fmt: skip
+    field_test(config, models, out)
+
+
+def _dream_test(preset, material, models, data, out):
+    from dreamfill.experiments.dreamtest import DreamTestConfig, dream_test
+
+    config = DreamTestConfig(material=material, dreams=preset.dreams, operator=preset.operator,
+                             seed=preset.seed, kappa=preset.agent.kappa)  # fmt: skip
+    dream_test(config, models, data, out)
+
+
+def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
+    """The pipeline's stages for `preset` in the run directory `out`."""
+    from dreamfill.agents.baseline import train_il
+    from dreamfill.agents.finetune import finetune_il
+    from dreamfill.agents.wm import train_agent
+    from dreamfill.logs.worksite import simulate_fills
+
+    ws, data, models = out / "worksite", out / "data", out / "models"
+    fills, val = data / "fills.parquet", data / "validation.parquet"
+    imi = data / "imitation.parquet"
+    wm, agent, il, il_rl = (models / n for n in ("world_model", "wm_controller", "baseline",
+                                                  "baseline_rl"))  # fmt: skip
+    side = lambda p: p.with_suffix(".json")  # noqa: E731
+    s = [
+        Stage("worksite", preset.worksite, [], [ws],
+              lambda _: _worksite(preset.worksite, ws, jobs)),
+        Stage("label", {}, [ws], [fills], lambda _: _label(ws, fills)),
+        Stage("validation", preset.validation, [], [val, side(val)],
+              lambda _: simulate_fills(preset.validation, val)),
+        Stage("imitation", preset.imitation, [], [imi, side(imi)],
+              lambda _: simulate_fills(preset.imitation, imi)),
+        Stage("world_model", {"preset": preset.world_model, "epochs": preset.world_model_epochs,
+                              "preset_file": _file_text(preset.world_model)}, [fills], [wm],
+              lambda resume: _world_model(preset, fills, wm, resume), resumable=True),
+        Stage("eval_wm", {}, [wm, val], [out / "eval_wm"],
+              lambda _: _eval_wm(wm, val, out / "eval_wm")),
+        Stage("wm_controller", preset.agent, [wm, fills], [agent],
+              lambda resume: train_agent(wm, fills, agent, preset.agent, resume=resume),
+              resumable=True),
+        Stage("baseline", preset.il, [imi], [il], lambda _: train_il(imi, il, preset.il)),
+        Stage("baseline_rl", preset.finetune, [il], [il_rl],
+              lambda _: finetune_il(il, il_rl, preset.finetune)),
+    ]  # fmt: skip
+    controllers = [wm, agent, il, il_rl]
+    for m in preset.materials:
+        cfg = {"trials": preset.trials, "machine": preset.machine, "operator": preset.operator,
+               "seed": preset.seed, "material": m}  # fmt: skip
+        d = out / "field_test" / m
+        s.append(Stage(f"field_test_{m}", cfg, controllers[1:], [d / "results.json"],
+                       lambda _, m=m, d=d: _field_test(preset, m, models, d)))  # fmt: skip
+    for m in preset.materials:
+        cfg = {"dreams": preset.dreams, "operator": preset.operator, "seed": preset.seed,
+               "material": m, "kappa": preset.agent.kappa}  # fmt: skip
+        d = out / "dream_test" / m
+        s.append(Stage(f"dream_test_{m}", cfg, [*controllers, val, imi, fills],
+                       [d / "results.json"],
+                       lambda _, m=m, d=d: _dream_test(preset, m, models, [val, imi, fills], d)))
+    return s
+
+
+def _file_text(spec: str) -> str | None:
+    """A TOML preset file's text (so editing it reruns the stage); None for a name."""
+    p = Path(spec)
+    return p.read_text() if spec.endswith(".toml") and p.is_file() else None
+
+
+def run_pipeline(preset: PipelinePreset, out: str | Path, jobs: int | None = None,
+                 log=print) -> dict:  # fmt: skip
+    """Run every stage (skipping those up to date); write `report.md` and `results.json`."""
+    from tqdm import tqdm
+
+    from dreamfill.experiments.report import collect, write_report
+
+    preset.check()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = jobs or min(2, os.cpu_count() or 1)
+    runs: list[StageRun] = []
+    todo = stages(preset, out, jobs)
+    t0 = time.perf_counter()
+    bar = tqdm(todo, desc="pipeline", unit="stage", position=0, leave=True)
+    for stage in bar:
+        bar.set_postfix_str(stage.name)
+        run = run_stage(out, stage, log=log)
+        runs.append(run)
+        log(f"{stage.name}: {'skipped' if run.skipped else 'done'} ({run.seconds:.0f} s)")
+    results = collect(preset, out, runs, time.perf_counter() - t0)
+    write_json_atomic(out / "results.json", results)
+    write_report(results, out / "report.md")
+    return results
+
+
+def load_results(out: Path) -> dict:
+    return json.loads((Path(out) / "results.json").read_text())

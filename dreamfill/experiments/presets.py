@@ -1,0 +1,119 @@
+"""The pipeline presets: one frozen dataclass per preset, naming every stage's settings.
+
+`quick` is what `make demo` runs (≤ 30 min on 2 CPU cores, measured in the README); `paper` is
+the paper's scale (§5.1: ~20 000 fillings, the 512-unit world model, 30 000 PPO episodes);
+`tiny` is the test-only run (a handful of fillings, one epoch, a few hundred PPO steps).
+
+Where the recipe is set: `QUICK.world_model` (a world-model preset name of
+`dreamfill.worldmodel.presets` or a TOML preset file) and `QUICK.agent` (the `AgentConfig` of
+PPO in the dream). Change those two fields to change what `dreamfill pipeline --preset quick`
+and `make demo` train.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from dreamfill.agents.baseline import ILConfig
+from dreamfill.agents.finetune import FinetuneConfig
+from dreamfill.agents.wm import AgentConfig
+from dreamfill.errors import ConfigError
+from dreamfill.logs.worksite import PRESETS as WORKSITE_PRESETS
+from dreamfill.logs.worksite import FillsConfig, WorksiteConfig
+
+TEST_MATERIAL = "gravel-0-64"
+"""The paper's test pile (§5.4): the field test, the fine-tune and Fig. 14–15 use it."""
+
+
+@dataclass(frozen=True)
+class PipelinePreset:
+    """Every setting of one `dreamfill pipeline` run."""
+
+    name: str
+    """Preset name (written into results.json)."""
+    worksite: tuple[WorksiteConfig, ...]
+    """Recording sessions (`dreamfill simulate worksite`), one after another."""
+    world_model: str = "quick"
+    """World-model preset (`quick`, `paper`, `dreamfill`) or a TOML preset file (train-wm)."""
+    world_model_epochs: int | None = None
+    """Override of the preset's max_epochs (None: the preset's)."""
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    """PPO in the dream (train-agent)."""
+    validation: FillsConfig = FillsConfig(machine="validation", operator="op-v",
+                                          material=TEST_MATERIAL, n=200)  # fmt: skip
+    """The validation set (§5.1: an unseen operator and machine on the test material)."""
+    imitation: FillsConfig = FillsConfig(machine="L576", operator="op-a",
+                                         material="blasted-rock-0-200", n=100,
+                                         site="imitation")  # fmt: skip
+    """The imitation set (§5.3: ~100 fillings of one expert on one pile)."""
+    il: ILConfig = ILConfig()
+    """The baseline's training (train-il)."""
+    finetune: FinetuneConfig = FinetuneConfig(material=TEST_MATERIAL, machine="L576",
+                                              fillings=20)  # fmt: skip
+    """baseline_rl: the fine-tune on the test pile (finetune-il)."""
+    materials: tuple[str, ...] = (TEST_MATERIAL, "gravel-16-32", "blasted-rock-0-200")
+    """Field-test materials (the first is the test pile of the headline figures)."""
+    machine: str = "L576"
+    """Field-test machine."""
+    operator: str = "op-a"
+    """The expert called `operator` in the field test (the imitation set's expert)."""
+    trials: int = 10
+    """Field-test fillings per controller and material (the paper: 10)."""
+    dreams: int = 32
+    """Dream-test dreams per controller and material."""
+    seed: int = 0
+    """Seed of the field and dream tests."""
+
+    def check(self) -> None:
+        if not self.materials:
+            raise ConfigError(f"preset {self.name}: expected at least one field-test material")
+        if self.trials < 1 or self.dreams < 1:
+            raise ConfigError(f"preset {self.name}: trials and dreams must be positive")
+
+
+TINY = PipelinePreset(
+    name="tiny",
+    worksite=(WorksiteConfig(site="1", machine="L576", hours=0.15, seed=1,
+                             visit_fillings=(3, 4)),),  # fmt: skip
+    world_model="quick",
+    world_model_epochs=1,
+    agent=AgentConfig(episodes=16, n_envs=4, n_steps=32, eval_every=16, eval_dreams=4,
+                      field_fillings=1),  # fmt: skip
+    validation=FillsConfig(machine="validation", operator="op-v", material=TEST_MATERIAL, n=4,
+                           faces=2),  # fmt: skip
+    imitation=FillsConfig(machine="L576", operator="op-a", material="blasted-rock-0-200", n=4,
+                          faces=2, site="imitation"),  # fmt: skip
+    il=ILConfig(epochs=2),
+    finetune=FinetuneConfig(material=TEST_MATERIAL, machine="L576", fillings=2, parallel=2,
+                            epochs=1),  # fmt: skip
+    materials=(TEST_MATERIAL,),
+    trials=2,
+    dreams=4,
+)
+"""Test-only: every stage for real, at a size that runs in seconds."""
+
+QUICK = PipelinePreset(
+    name="quick",
+    worksite=WORKSITE_PRESETS["quick"],
+    world_model="quick",
+    agent=replace(AgentConfig(), episodes=3_000),
+)
+"""`make demo`: ~1 000 recorded fillings, the 64-unit world model, 3 000 PPO episodes (the
+AgentConfig defaults otherwise), 10 trials on three materials."""
+
+PAPER = PipelinePreset(
+    name="paper",
+    worksite=WORKSITE_PRESETS["paper"],
+    world_model="paper",
+    agent=AgentConfig(),
+)
+"""The paper's scale: ~20 000 fillings, 512 LSTM units, 30 000 PPO episodes (Table 1)."""
+
+PIPELINE_PRESETS: dict[str, PipelinePreset] = {p.name: p for p in (TINY, QUICK, PAPER)}
+
+
+def pipeline_preset(name: str) -> PipelinePreset:
+    """A preset by name; a ConfigError lists the names."""
+    if name not in PIPELINE_PRESETS:
+        raise ConfigError(f"--preset {name!r}: expected one of {list(PIPELINE_PRESETS)}")
+    return PIPELINE_PRESETS[name]

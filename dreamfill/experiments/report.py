@@ -1,0 +1,179 @@
+"""The pipeline's `results.json` and `report.md`: every metric beside the paper's figure."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import platform
+import time
+from pathlib import Path
+
+from dreamfill.experiments.dreamtest import compare
+from dreamfill.savedmodel import write_text_atomic
+
+PAPER = {
+    "mass_mape": "10.5 % on the validation set (§6.1, Fig. 12)",
+    "convergence": "~10 000 episodes (§6.2, Fig. 13)",
+    "successes": "10/10 for every controller (§6.3, Fig. 14)",
+    "ranking": "wm_controller ≈ baseline_rl > baseline; all beat the operator (Fig. 14)",
+    "smoothness": "wm_controller smoother than baseline (Fig. 15)",
+}
+
+
+def _read_json(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _evals(agent_dir: Path) -> list[dict]:
+    path = agent_dir / "eval.csv"
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [{k: float(v) for k, v in row.items() if v not in ("", None)}
+                for row in csv.DictReader(f)]  # fmt: skip
+
+
+def convergence(evals: list[dict], share: float = 0.95) -> float | None:
+    """Episodes until the dream reward first reached `share` of its best evaluation."""
+    rows = [e for e in evals if "dream_reward" in e and "episodes" in e]
+    if not rows:
+        return None
+    best = max(e["dream_reward"] for e in rows)
+    return next(e["episodes"] for e in rows if e["dream_reward"] >= share * best)
+
+
+def checks(ft: dict) -> dict:
+    """The issue's targets on the test pile (quick preset), each True/False/None (not run)."""
+    wm, base, rl, op = (ft.get(n) for n in ("wm_controller", "baseline", "baseline_rl",
+                                            "operator"))  # fmt: skip
+    if wm is None:
+        return {}
+    out = {"wm_controller_all_successes": wm["successes"] == wm["trials"]}
+    if base:
+        out["wm_mass_ge_baseline"] = wm["mass_mean"] >= base["mass_mean"]
+        out["wm_time_le_baseline"] = wm["time_mean"] <= base["time_mean"]
+        out["wm_smoother_than_baseline"] = all(
+            wm["smoothness"][c] < base["smoothness"][c] for c in ("u_tilt", "u_lift"))
+    if op:
+        out["wm_mass_ge_operator"] = wm["mass_mean"] >= op["mass_mean"]
+    if rl:
+        out["wm_mass_within_5pct_of_baseline_rl"] = wm["mass_mean"] >= 0.95 * rl["mass_mean"]
+    return out
+
+
+def collect(preset, out: Path, runs, total_seconds: float) -> dict:
+    """results.json: field and dream tests, world model, agent, checks, timings per stage."""
+    field, dream, rank = {}, {}, {}
+    for m in preset.materials:
+        f = _read_json(out / "field_test" / m / "results.json")
+        d = _read_json(out / "dream_test" / m / "results.json")
+        if f:
+            field[m] = f["controllers"]
+        if d:
+            dream[m] = d["controllers"]
+        if f and d:
+            rank[m] = compare(d["controllers"], f["controllers"])
+    wm = _read_json(out / "eval_wm" / "metrics.json") or {}
+    mass = wm.get("mass", {})
+    evals = _evals(out / "models" / "wm_controller")
+    last = evals[-1] if evals else {}
+    test = preset.materials[0]
+    return {
+        "preset": preset.name,
+        "config": dataclasses.asdict(preset),
+        "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                    "python": platform.python_version()},  # fmt: skip
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "field_test": field,
+        "dream_test": dream,
+        "dream_vs_field": rank,
+        "world_model": {
+            "mass_mape": mass.get("mape"),
+            "mass_mape_h_dream": mass.get("mape_hdream"),
+            "mass_mape_training_mean": mass.get("mape_training_mean"),
+            "rmse_h1": (wm.get("horizons") or {}).get("1"),
+        },
+        "agent": {"evaluations": evals, "last": last, "convergence_episodes": convergence(evals)},
+        "checks": {test: checks(field.get(test, {}))},
+        "timings": {r.name: round(r.seconds, 1) for r in runs},
+        "skipped": [r.name for r in runs if r.skipped],
+        "resumed": [r.name for r in runs if r.resumed],
+        "this_run_seconds": round(total_seconds, 1),
+    }
+
+
+def _f(x, fmt="{:.0f}") -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "—"
+    return fmt.format(x)
+
+
+def write_report(results: dict, path: Path) -> None:
+    """report.md: headline table beside the paper, per-material tables, figures, timings."""
+    lines = [f"# dreamfill pipeline report — preset `{results['preset']}`", "",
+             f"{results['date']}, {results['machine']['platform']}.", ""]  # fmt: skip
+    wm = results["world_model"]
+    agent = results["agent"]
+    test = next(iter(results["config"]["materials"]))
+    ft = results["field_test"].get(test, {})
+    chk = results["checks"].get(test, {})
+    lines += ["## Headline, beside the paper", "",
+              "| metric | dreamfill | paper |", "|---|---|---|",
+              f"| world-model mass MAPE, validation set, h = 1 (h = dream) | "
+              f"{_f(wm['mass_mape'], '{:.2f} %')} ({_f(wm['mass_mape_h_dream'], '{:.2f} %')}) | "
+              f"{PAPER['mass_mape']} |",
+              f"| PPO episodes to 95 % of the best dream reward | "
+              f"{_f(agent['convergence_episodes'])} | {PAPER['convergence']} |"]  # fmt: skip
+    last = agent.get("last") or {}
+    if last:
+        lines.append(f"| last evaluation: dream reward / field reward | "
+                     f"{_f(last.get('dream_reward'), '{:.3f}')} / "
+                     f"{_f(last.get('field_reward'), '{:.3f}')} | — |")  # fmt: skip
+    for name, r in ft.items():
+        lines.append(f"| {test}: {name} successes | {r['successes']}/{r['trials']} | "
+                     f"{PAPER['successes']} |")  # fmt: skip
+    for key, ok in chk.items():
+        lines.append(f"| check: {key.replace('_', ' ')} | {'yes' if ok else '**no**'} | "
+                     f"{PAPER['smoothness'] if 'smooth' in key else PAPER['ranking']} |")
+    lines.append("")
+    for m, table in results["field_test"].items():
+        lines += [f"## Field test: {m}", "",
+                  "| controller | mass [kg] | loading time [s] | successes | "
+                  "smoothness u_tilt / u_lift / u_throttle [per tick] |", "|---|---|---|---|---|"]
+        for name, r in table.items():
+            s = r["smoothness"]
+            lines.append(
+                f"| {name} | {r['mass_mean']:.0f} ± {r['mass_std']:.0f} | "
+                f"{r['time_mean']:.2f} ± {r['time_std']:.2f} | {r['successes']}/{r['trials']} | "
+                f"{s['u_tilt']:.4f} / {s['u_lift']:.4f} / {s['u_throttle']:.4f} |")
+        lines += ["", f"![Fig. 14-like, {m}](field_test/{m}/fig14.png)",
+                  f"![Fig. 15-like, {m}](field_test/{m}/fig15.png)", ""]  # fmt: skip
+        dream = results["dream_test"].get(m)
+        if dream:
+            rank = results["dream_vs_field"].get(m, {})
+            lines += [f"Dream test on {m} (dreams primed on recorded fillings of this "
+                      "material), beside the field:", "",
+                      "| controller | dream mass [kg] | field mass [kg] | dream time [s] | "
+                      "field time [s] | dream filled | field filled |",
+                      "|---|---|---|---|---|---|---|"]  # fmt: skip
+            for name, d in dream.items():
+                f = table.get(name, {})
+                lines.append(
+                    f"| {name} | {d['mass_mean']:.0f} | {_f(f.get('mass_mean'))} | "
+                    f"{d['time_mean']:.2f} | {_f(f.get('time_mean'), '{:.2f}')} | "
+                    f"{d['successes']}/{d['dreams']} | "
+                    f"{f.get('successes', '—')}/{f.get('trials', '—')} |")
+            lines += ["", "Rank agreement of the dream with the field across controllers "
+                      f"(Spearman): mass {_f(rank.get('mass_spearman'), '{:.2f}')}, time "
+                      f"{_f(rank.get('time_spearman'), '{:.2f}')}, reward "
+                      f"{_f(rank.get('reward_spearman'), '{:.2f}')}.", ""]  # fmt: skip
+    lines += ["## World model", "", "![mass](eval_wm/mass.png) ![horizons](eval_wm/horizons.png)",
+              "", "## wm_controller training (cf. Fig. 13)", "",
+              "![Fig. 13-like](models/wm_controller/fig13.png)", "",
+              "## Stage timings", "", "| stage | seconds | this run |", "|---|---|---|"]
+    for name, sec in results["timings"].items():
+        lines.append(f"| {name} | {sec:.0f} | {'skipped' if name in results['skipped'] else 'ran'} |")
+    lines += ["", f"This run: {results['this_run_seconds']:.0f} s.", ""]
+    write_text_atomic(path, "\n".join(lines))
