@@ -57,7 +57,7 @@ def register(app: typer.Typer) -> None:
     def dream_test_cmd(
         models: Annotated[Path, typer.Option(help="models directory (DIR/models)")],
         data: Annotated[
-            list[Path], typer.Option(help="fills Parquet file(s) to prime on (first with the material)")
+            list[Path], typer.Option(help="fills Parquet file(s) to prime on (first one with it)")
         ],
         out: Annotated[Path, typer.Option(help="directory for results.json")],
         controllers: Annotated[str, typer.Option(help="comma-separated names")] = CONTROLLERS,
@@ -99,7 +99,7 @@ def register(app: typer.Typer) -> None:
     def pipeline_cmd(
         out: Annotated[Path, typer.Option(help="run directory (the fixed layout)")],
         preset: Annotated[str, typer.Option(help="quick, paper or tiny")] = "quick",
-        jobs: Annotated[int, typer.Option(help="processes for the worksite sessions (0: auto)")] = 0,
+        jobs: Annotated[int, typer.Option(help="worksite sessions run at once (0: auto)")] = 0,
     ) -> None:
         """Every stage from the worksite recordings to report.md and results.json; a rerun
         skips the stages whose outputs exist for the same inputs and config."""

@@ -19,7 +19,7 @@ import numpy as np
 
 from dreamfill.controller import select_rows
 from dreamfill.errors import UserError
-from dreamfill.experiments.fieldtest import OPERATOR, MODEL_CONTROLLERS, load_controllers
+from dreamfill.experiments.fieldtest import MODEL_CONTROLLERS, OPERATOR, load_controllers
 from dreamfill.savedmodel import write_json_atomic
 from dreamfill.signals import DT
 from dreamfill.table1 import TABLE1
@@ -140,7 +140,8 @@ def dream_test(config: DreamTestConfig, models: Path, data: list[Path], out: Pat
         results[cname] = summarize(run_in_dream(ctrl, dreamer, fills, config.seed))
     doc = {"config": config.__dict__ | {"controllers": list(config.controllers)},
            "world_model": str(world_dir), "priming": str(source),
-           "priming_fill_ids": priming.fill_ids[fills].tolist(), "controllers": results}  # fmt: skip
+           "priming_fill_ids": priming.fill_ids[fills].tolist(),
+           "controllers": results}  # fmt: skip
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "results.json", doc)
@@ -154,7 +155,8 @@ def compare(dream: dict, field: dict, w1: float = TABLE1.w1) -> dict:
     names = [n for n in dream if n in field]
 
     def field_reward(r: dict) -> float:
-        return float(np.mean(np.minimum(np.asarray(r["mass"]) / w1, 1.0) * np.asarray(r["success"])))
+        m, ok = np.asarray(r["mass"]), np.asarray(r["success"])
+        return float(np.mean(np.minimum(m / w1, 1.0) * ok))
 
     out = {"controllers": names}
     for key, f in (("mass", lambda r: r["mass_mean"]), ("time", lambda r: r["time_mean"])):

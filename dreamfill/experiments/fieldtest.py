@@ -122,7 +122,8 @@ def pile_states(material: Material, machine: Machine, trials: int, digger, seed:
     states = []
     for j in range(trials):
         states.append(pile)
-        pile = run_fillings(digger, machine, pile, seed=np.random.SeedSequence([seed, 0xD16, j])).piles
+        noise = np.random.SeedSequence([seed, 0xD16, j])
+        pile = run_fillings(digger, machine, pile, seed=noise).piles
     return concat_piles(states)
 
 

@@ -174,6 +174,7 @@ def write_report(results: dict, path: Path) -> None:
               "![Fig. 13-like](models/wm_controller/fig13.png)", "",
               "## Stage timings", "", "| stage | seconds | this run |", "|---|---|---|"]
     for name, sec in results["timings"].items():
-        lines.append(f"| {name} | {sec:.0f} | {'skipped' if name in results['skipped'] else 'ran'} |")
+        state = "skipped" if name in results["skipped"] else "ran"
+        lines.append(f"| {name} | {sec:.0f} | {state} |")
     lines += ["", f"This run: {results['this_run_seconds']:.0f} s.", ""]
     write_text_atomic(path, "\n".join(lines))

@@ -1,0 +1,155 @@
+"""The field test, the dream test and the pipeline: a tiny real run end to end, its stage
+skip and resume, a TOML material, and clear errors for bad controller names and model dirs."""
+
+import json
+
+import pytest
+
+from dreamfill.errors import UserError
+from dreamfill.experiments.fieldtest import FieldTestConfig, field_test
+from dreamfill.experiments.pipeline import run_pipeline
+from dreamfill.experiments.presets import PIPELINE_PRESETS, QUICK, TINY
+from dreamfill.experiments.stages import STAMPS, Stage, run_stage
+from dreamfill.field import MATERIALS
+
+CONTROLLERS = ("operator", "baseline", "baseline_rl", "wm_controller")
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    results = run_pipeline(TINY, out, jobs=1, log=lambda *_: None)
+    return out, results
+
+
+def test_tiny_pipeline_writes_the_layout_and_results(tiny):
+    out, results = tiny
+    for p in ("data/fills.parquet", "data/validation.parquet", "data/imitation.parquet",
+              "report.md", "results.json", "field_test/gravel-0-64/results.json",
+              "field_test/gravel-0-64/fig14.png", "field_test/gravel-0-64/fig15.png"):
+        assert (out / p).is_file(), p
+    for name in ("world_model", "wm_controller", "baseline", "baseline_rl"):
+        assert (out / "models" / name).is_dir(), name
+    saved = json.loads((out / "results.json").read_text())
+    ft = saved["field_test"]["gravel-0-64"]
+    assert set(ft) == set(CONTROLLERS)
+    for r in ft.values():
+        assert r["trials"] == TINY.trials and 0 <= r["successes"] <= r["trials"]
+        assert 0 < r["mass_mean"] < 20_000 and r["time_mean"] >= 0
+    assert saved["world_model"]["mass_mape"] > 0
+    assert set(saved["timings"]) >= {"worksite", "label", "world_model", "wm_controller",
+                                     "baseline", "baseline_rl", "field_test_gravel-0-64",
+                                     "dream_test_gravel-0-64"}  # fmt: skip
+    assert set(saved["dream_test"]["gravel-0-64"]) == set(CONTROLLERS)
+    report = (out / "report.md").read_text()
+    assert "![Fig. 14-like, gravel-0-64](field_test/gravel-0-64/fig14.png)" in report
+    assert "10.5 %" in report  # the paper's figure beside ours
+
+
+def test_rerun_does_no_work(tiny):
+    out, _ = tiny
+    before = {p: p.stat().st_mtime_ns for p in (out / "models").rglob("*") if p.is_file()}
+    again = run_pipeline(TINY, out, jobs=1, log=lambda *_: None)
+    assert set(again["skipped"]) == set(again["timings"])
+    after = {p: p.stat().st_mtime_ns for p in (out / "models").rglob("*") if p.is_file()}
+    assert after == before
+
+
+def test_resume_after_a_crash_reruns_only_the_unfinished_stage(tiny):
+    out, _ = tiny
+    # A crash after baseline_rl began writing and before its stamp: partial output, no stamp.
+    (out / STAMPS / "baseline_rl.json").unlink()
+    (out / "models" / "baseline_rl" / "meta.json").unlink()
+    again = run_pipeline(TINY, out, jobs=1, log=lambda *_: None)
+    ran = set(again["timings"]) - set(again["skipped"])
+    assert "baseline_rl" in ran
+    assert not ran & {"worksite", "label", "validation", "imitation", "world_model",
+                      "wm_controller", "baseline"}  # fmt: skip
+    assert (out / "models" / "baseline_rl" / "meta.json").is_file()
+
+
+def test_stage_stamp_key_resume_and_invalidation(tmp_path):
+    src = tmp_path / "in.txt"
+    src.write_text("a")
+    target = tmp_path / "out"
+    calls = []
+
+    def work(resume, crash=False):
+        calls.append(resume)
+        target.mkdir(exist_ok=True)
+        (target / "part").write_text(str(len(calls)))
+        if crash:
+            raise KeyboardInterrupt
+
+    crashing = Stage("s", {"x": 1}, [src], [target], lambda r: work(r, True), resumable=True)
+    with pytest.raises(KeyboardInterrupt):
+        run_stage(tmp_path, crashing, log=lambda *_: None)
+    assert not (tmp_path / STAMPS / "s.json").exists()
+    stage = Stage("s", {"x": 1}, [src], [target], work, resumable=True)
+    first = run_stage(tmp_path, stage, log=lambda *_: None)
+    assert calls == [False, True] and not first.skipped and first.resumed  # continued
+    assert run_stage(tmp_path, stage, log=lambda *_: None).skipped
+    src.write_text("b")  # new input content: runs again from scratch
+    assert not run_stage(tmp_path, stage, log=lambda *_: None).skipped and calls[-1] is False
+    changed = Stage("s", {"x": 2}, [src], [target], work, resumable=True)
+    assert not run_stage(tmp_path, changed, log=lambda *_: None).skipped
+
+
+def test_field_test_takes_a_toml_material_like_a_catalogue_name(tmp_path):
+    mine = tmp_path / "my-gravel.toml"
+    mine.write_text(MATERIALS["gravel-0-64"].to_toml().replace("gravel-0-64", "my-gravel"))
+    cfg = dict(controllers=("operator",), trials=1, seed=3)
+    a = field_test(FieldTestConfig(material=str(mine), **cfg), None, tmp_path / "a")
+    b = field_test(FieldTestConfig(material="gravel-0-64", **cfg), None, tmp_path / "b")
+    assert a["config"]["material"] == "my-gravel"
+    # the same properties and seeds: the same fillings
+    same = b["controllers"]["operator"]["mass"]
+    assert a["controllers"]["operator"]["mass"] == pytest.approx(same)
+    assert (tmp_path / "a" / "fig14.png").is_file()
+
+
+def test_field_test_same_pile_states_for_every_controller(tmp_path):
+    cfg = FieldTestConfig(controllers=("operator", "op-a"), trials=2, seed=1)
+    doc = field_test(cfg, None, tmp_path)
+    # `operator` is op-a: the same pile states, noise and operator give the same fillings,
+    # while the pile evolves between trials (different masses from trial to trial).
+    op, same = doc["controllers"]["operator"], doc["controllers"]["op-a"]
+    assert op["mass"] == same["mass"] and len(set(op["mass"])) == 2
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--controllers", "operator,nobody"], "no model directory"),
+        (["--controllers", "baseline"], "needs --models"),
+        (["--controllers", "operator", "--material", "moon-dust"], "catalogue material"),
+    ],
+)
+def test_field_test_cli_bad_input_is_a_clear_error(tmp_path, capsys, monkeypatch, args, message):
+    from dreamfill.cli import main
+
+    models = [] if "needs --models" in message else ["--models", str(tmp_path / "models")]
+    (tmp_path / "models").mkdir()
+    monkeypatch.setattr("sys.argv", ["dreamfill", "field-test", "--out", str(tmp_path / "o"),
+                                     "--trials", "1", *models, *args])  # fmt: skip
+    with pytest.raises(SystemExit) as exc:
+        main()
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.startswith("error: ") and message in err, err
+    assert "Traceback" not in err
+
+
+def test_missing_model_directory_and_world_model_are_user_errors(tmp_path):
+    from dreamfill.experiments.dreamtest import DreamTestConfig, dream_test
+
+    with pytest.raises(UserError, match="no model directory"):
+        field_test(FieldTestConfig(controllers=("wm_controller",)), tmp_path, tmp_path / "o")
+    with pytest.raises(UserError, match="no world model"):
+        dream_test(DreamTestConfig(), tmp_path, [], tmp_path / "o")
+
+
+def test_presets_are_one_definition():
+    assert set(PIPELINE_PRESETS) == {"tiny", "quick", "paper"}
+    assert QUICK.world_model == "quick" and QUICK.trials == 10
+    assert QUICK.materials[0] == "gravel-0-64" and len(QUICK.materials) >= 3
+    assert all(m in MATERIALS for p in PIPELINE_PRESETS.values() for m in p.materials)
