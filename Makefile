@@ -5,6 +5,8 @@ BIN := $(VENV)/bin
 OUT ?= runs/demo
 
 .PHONY: demo test test-slow lint bench clean
+# `make bench QUICK=1`: every benchmark, shorter (a few minutes); the file says it was quick.
+QUICK ?=
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,8 +18,10 @@ $(VENV)/.installed: pyproject.toml
 
 .venv: $(VENV)/.installed
 
+# The whole pipeline (issue 12): worksite → data → world model → agents → field and dream tests
+# → $(OUT)/report.md, $(OUT)/results.json. A rerun skips the stages already done.
 demo: .venv
-	$(BIN)/dreamfill field calibrate --trials 20 --json $(OUT)/calibration.json --force
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/dreamfill pipeline --preset quick --out $(OUT)
 
 lint: .venv
 	$(BIN)/ruff check dreamfill tests benchmarks
@@ -28,14 +32,10 @@ test: lint
 test-slow: .venv
 	$(BIN)/python -m pytest -q -m slow
 
+# Every benchmark, one at a time, into runs/bench/*.json and BENCHMARKS.md (figure beside goal).
 bench: .venv
-	mkdir -p runs/bench
-	$(BIN)/python benchmarks/field_speed.py --json runs/bench/field.json
-	$(BIN)/python benchmarks/label_speed.py
-	$(BIN)/python benchmarks/worldmodel_speed.py --json runs/bench/worldmodel.json
-	$(BIN)/python benchmarks/dream_speed.py --compile --json runs/bench/dream.json
-	$(BIN)/python benchmarks/field_predictability.py --json runs/bench/field_predictability.json
-	$(BIN)/python benchmarks/tick_latency.py --json runs/bench/tick_latency.json
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python benchmarks/run_all.py \
+		$(if $(QUICK),--quick) --dir runs/bench --pipeline $(OUT)/results.json --out BENCHMARKS.md
 
 clean:
 	rm -rf $(VENV) runs
