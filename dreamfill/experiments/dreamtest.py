@@ -3,9 +3,11 @@
 The paper's conclusion proposes testing controllers without a machine: here every controller
 drives the same dreams — the same recorded fillings of the chosen material as priming, the same
 sampling noise — through the same rules as on the machine: its carry reads the priming samples
-first (as the runtime's entry program lets it read them), then it acts at every 15 ms sample,
-its command held for its `hold` ticks, until x̂ reaches the exit tilt angle (filled) or the
-22.5 s limit (truncated). The dream has no "stuck": a dream that never exits is truncated.
+first (as the runtime's entry program lets it read them; a controller's own state sees the
+commands it would have sent, the dream the recorded ones), then the runtime's loading rules
+apply — the rest of its entry program, then its command held for `hold` ticks — until x̂
+reaches the exit tilt angle (filled) or the 22.5 s limit (truncated). The dream has no
+"stuck": a dream that never exits is truncated.
 `compare` puts dream and field side by side: the rank correlation (Spearman) of the
 controllers' mean mass, loading time and reward in the two.
 """
@@ -21,7 +23,7 @@ from dreamfill.controller import select_rows
 from dreamfill.errors import UserError
 from dreamfill.experiments.fieldtest import MODEL_CONTROLLERS, OPERATOR, load_controllers
 from dreamfill.savedmodel import write_json_atomic
-from dreamfill.signals import DT
+from dreamfill.signals import ACT_HIGH, ACT_LOW, DT
 from dreamfill.table1 import TABLE1
 
 
@@ -74,22 +76,33 @@ def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int) -> dict:
         obs = norm.decode_obs(primed[:, t, :6]).cpu().numpy().astype(np.float32)
         new, _ = controller.act(carry, obs)
         carry = select_rows(t < lengths, new, carry)
+    # The runtime's loading rules (`controller.run_tick`), the tick counted from the first
+    # sample of the filling: the entry program until its end, then the controller's command,
+    # changed every `hold` ticks from the hand-over.
+    entry = getattr(controller, "entry", None)
+    n_entry = entry.ticks if entry is not None else 0
     hold = max(int(getattr(controller, "hold", 1)), 1)
+    k = lengths.astype(np.int64).copy()
     held = np.zeros((n, 3), dtype=np.float32)
     done = np.zeros(n, dtype=bool)
     filled = np.zeros(n, dtype=bool)
-    for tick in range(K_MAX):
+    for _ in range(K_MAX):
         obs = norm.decode_obs(dream.x).cpu().numpy().astype(np.float32)
         carry, action = controller.act(carry, obs)
         action = np.asarray(action.detach().cpu() if hasattr(action, "detach") else action)
-        if tick % hold == 0:
-            held = np.clip(np.nan_to_num(action.astype(np.float32)), [-1, -1, 0], [1, 1, 1])
+        change = (k >= n_entry) & ((k - n_entry) % hold == 0)
+        held[change] = np.clip(np.nan_to_num(action[change]), ACT_LOW, ACT_HIGH)
+        command = held.copy()
+        in_entry = k < n_entry
+        if in_entry.any():
+            command[in_entry] = entry.commands[k[in_entry]]
         dream, exited, limited = dreamer.act(
-            dream, torch.from_numpy(held).to(dreamer.device), dreamer.noise(1, n, gen), 1
+            dream, torch.from_numpy(command).to(dreamer.device), dreamer.noise(1, n, gen), 1
         )
         filled |= exited.cpu().numpy() & ~done
         done |= (exited | limited).cpu().numpy()
-        if done.all() or int(dream.k.min()) >= K_MAX:
+        k += 1
+        if done.all():
             break
     return {
         "mass": dreamer.mass_kg(dream),

@@ -12,7 +12,7 @@ and `make demo` train.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 from dreamfill.agents.baseline import ILConfig
 from dreamfill.agents.finetune import FinetuneConfig
@@ -95,11 +95,14 @@ TINY = PipelinePreset(
 QUICK = PipelinePreset(
     name="quick",
     worksite=WORKSITE_PRESETS["quick"],
+    # The recipe: the lead sets these two fields (a world-model preset name or TOML file, and
+    # PPO's settings); today's `quick` world model and the AgentConfig defaults (30 000
+    # episodes, Table 1).
     world_model="quick",
-    agent=replace(AgentConfig(), episodes=3_000),
+    agent=AgentConfig(),
 )
-"""`make demo`: ~1 000 recorded fillings, the 64-unit world model, 3 000 PPO episodes (the
-AgentConfig defaults otherwise), 10 trials on three materials."""
+"""`make demo`: ~1 000 recorded fillings, the 64-unit world model, PPO with the AgentConfig
+defaults, 10 trials on three materials."""
 
 PAPER = PipelinePreset(
     name="paper",
