@@ -122,7 +122,7 @@ def test_field_test_same_pile_states_for_every_controller(tmp_path):
     [
         (["--controllers", "operator,nobody"], "no model directory"),
         (["--controllers", "baseline"], "needs --models"),
-        (["--controllers", "operator", "--material", "moon-dust"], "catalogue material"),
+        (["--controllers", "operator", "--material", "moon-dust"], "--material 'moon-dust'"),
     ],
 )
 def test_field_test_cli_bad_input_is_a_clear_error(tmp_path, capsys, monkeypatch, args, message):

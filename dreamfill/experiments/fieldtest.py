@@ -21,15 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from dreamfill.errors import CheckpointError, ConfigError, UserError
-from dreamfill.field import (
-    MACHINES,
-    MATERIALS,
-    OPERATORS,
-    Machine,
-    Material,
-    concat_piles,
-    make_piles,
-)
+from dreamfill.field import OPERATORS, Machine, Material, concat_piles, make_piles
+from dreamfill.field.optimum import resolve_machine, resolve_material
 from dreamfill.savedmodel import csv_text, write_json_atomic, write_text_atomic
 from dreamfill.signals import ACTIONS, DT
 
@@ -57,28 +50,6 @@ class FieldTestConfig:
     """The expert behind the name `operator` (and the reference digger of the pile states)."""
     seed: int = 0
     """Seed of the pile, of the machine noise and of the operator."""
-
-
-def load_material(spec: str) -> Material:
-    """A catalogue material by name or a material TOML file."""
-    if spec in MATERIALS:
-        return MATERIALS[spec]
-    if spec.endswith(".toml"):
-        return Material.from_toml(spec)
-    raise ConfigError(
-        f"--material {spec!r}: expected a catalogue material {sorted(MATERIALS)} or a TOML file"
-    )
-
-
-def load_machine(spec: str) -> Machine:
-    """A catalogue machine by name or a machine TOML file."""
-    if spec in MACHINES:
-        return MACHINES[spec]
-    if spec.endswith(".toml"):
-        return Machine.from_toml(spec)
-    raise ConfigError(
-        f"--machine {spec!r}: expected a catalogue machine {sorted(MACHINES)} or a TOML file"
-    )
 
 
 def load_controllers(names: tuple[str, ...], models: Path | None, operator: str, seed: int):
@@ -163,7 +134,8 @@ def field_test(config: FieldTestConfig, models: Path | None, out: Path, progress
 
     if config.trials < 1:
         raise ConfigError(f"--trials {config.trials}: expected at least one trial")
-    material, machine = load_material(config.material), load_machine(config.machine)
+    material = resolve_material(config.material)
+    machine = resolve_machine(config.machine)
     ctrls = load_controllers(config.controllers, models, config.operator, config.seed)
     digger = ScriptedController(config.operator, config.seed)
     states = pile_states(material, machine, config.trials, digger, config.seed)

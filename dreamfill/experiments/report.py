@@ -22,6 +22,17 @@ PAPER = {
 }
 
 
+TARGETS = {
+    "wm_controller_all_successes": "wm_controller fills in every trial",
+    "wm_mass_ge_baseline": "wm_controller's mean mass ≥ baseline's",
+    "wm_time_le_baseline": "wm_controller's mean loading time ≤ baseline's",
+    "wm_smoother_than_baseline": "wm_controller's u_tilt and u_lift change less per tick than "
+    "baseline's",
+    "wm_mass_ge_operator": "wm_controller's mean mass ≥ the operator's",
+    "wm_mass_within_5pct_of_baseline_rl": "wm_controller's mean mass ≥ 95 % of baseline_rl's",
+}
+
+
 def _read_json(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
@@ -65,7 +76,7 @@ def checks(ft: dict) -> dict:
 
 def collect(preset, out: Path, runs, total_seconds: float) -> dict:
     """results.json: field and dream tests, world model, agent, checks, timings per stage."""
-    field, dream, rank = {}, {}, {}
+    field, dream, rank, priming_sources = {}, {}, {}, {}
     for m in preset.materials:
         f = _read_json(out / "field_test" / m / "results.json")
         d = _read_json(out / "dream_test" / m / "results.json")
@@ -75,6 +86,7 @@ def collect(preset, out: Path, runs, total_seconds: float) -> dict:
             dream[m] = d["controllers"]
         if f and d:
             rank[m] = compare(d["controllers"], f["controllers"])
+            priming_sources[m] = Path(d["priming"]).name
     wm = _read_json(out / "eval_wm" / "metrics.json") or {}
     mass = wm.get("mass", {})
     evals = _evals(out / "models" / "wm_controller")
@@ -89,6 +101,7 @@ def collect(preset, out: Path, runs, total_seconds: float) -> dict:
         "field_test": field,
         "dream_test": dream,
         "dream_vs_field": rank,
+        "dream_priming": priming_sources,
         "world_model": {
             "mass_mape": mass.get("mape"),
             "mass_mape_h_dream": mass.get("mape_hdream"),
@@ -110,6 +123,14 @@ def _f(x, fmt="{:.0f}") -> str:
     return fmt.format(x)
 
 
+def dream_n(results: dict, material: str) -> int:
+    return next(iter(results["dream_test"][material].values()))["dreams"]
+
+
+def priming(results: dict, material: str) -> str:
+    return results.get("dream_priming", {}).get(material, "?")
+
+
 def write_report(results: dict, path: Path) -> None:
     """report.md: headline table beside the paper, per-material tables, figures, timings."""
     lines = [f"# dreamfill pipeline report — preset `{results['preset']}`", "",
@@ -122,9 +143,11 @@ def write_report(results: dict, path: Path) -> None:
     lines += ["## Headline, beside the paper", "",
               "| metric | dreamfill | paper |", "|---|---|---|",
               f"| world-model mass MAPE, validation set, h = 1 (h = dream) | "
-              f"{_f(wm['mass_mape'], '{:.2f} %')} ({_f(wm['mass_mape_h_dream'], '{:.2f} %')}) | "
+              f"{_f(wm['mass_mape'], '{:.2f} %')} ({_f(wm['mass_mape_h_dream'], '{:.2f} %')}); "
+              f"predicting the training mean: {_f(wm['mass_mape_training_mean'], '{:.2f} %')} | "
               f"{PAPER['mass_mape']} |",
-              f"| PPO episodes to 95 % of the best dream reward | "
+              f"| PPO episodes to 95 % of the best dream reward (evaluated every "
+              f"{results['config']['agent']['eval_every']}) | "
               f"{_f(agent['convergence_episodes'])} | {PAPER['convergence']} |"]  # fmt: skip
     last = agent.get("last") or {}
     if last:
@@ -132,12 +155,17 @@ def write_report(results: dict, path: Path) -> None:
                      f"{_f(last.get('dream_reward'), '{:.3f}')} / "
                      f"{_f(last.get('field_reward'), '{:.3f}')} | — |")  # fmt: skip
     for name, r in ft.items():
-        lines.append(f"| {test}: {name} successes | {r['successes']}/{r['trials']} | "
-                     f"{PAPER['successes']} |")  # fmt: skip
-    for key, ok in chk.items():
-        lines.append(f"| check: {key.replace('_', ' ')} | {'yes' if ok else '**no**'} | "
-                     f"{PAPER['smoothness'] if 'smooth' in key else PAPER['ranking']} |")
+        lines.append(f"| {test}: {name} mass / loading time / successes | "
+                     f"{r['mass_mean']:.0f} kg / {r['time_mean']:.2f} s / "
+                     f"{r['successes']}/{r['trials']} | {PAPER['successes']} |")  # fmt: skip
     lines.append("")
+    if chk:
+        lines += [f"### The issue's targets on {test} (issue 12)", "",
+                  "| target | met | paper |", "|---|---|---|"]  # fmt: skip
+        for key, ok in chk.items():
+            paper = PAPER["smoothness"] if "smooth" in key else PAPER["ranking"]
+            lines.append(f"| {TARGETS.get(key, key)} | {'yes' if ok else '**no**'} | {paper} |")
+        lines.append("")
     for m, table in results["field_test"].items():
         lines += [f"## Field test: {m}", "",
                   "| controller | mass [kg] | loading time [s] | successes | "
@@ -153,8 +181,9 @@ def write_report(results: dict, path: Path) -> None:
         dream = results["dream_test"].get(m)
         if dream:
             rank = results["dream_vs_field"].get(m, {})
-            lines += [f"Dream test on {m} (dreams primed on recorded fillings of this "
-                      "material), beside the field:", "",
+            lines += [f"Dream test on {m} ({dream_n(results, m)} dreams per controller, primed "
+                      f"on recorded fillings of this material from `{priming(results, m)}`), "
+                      "beside the field:", "",
                       "| controller | dream mass [kg] | field mass [kg] | dream time [s] | "
                       "field time [s] | dream filled | field filled |",
                       "|---|---|---|---|---|---|---|"]  # fmt: skip
