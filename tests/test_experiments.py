@@ -81,17 +81,18 @@ def test_stage_stamp_key_resume_and_invalidation(tmp_path):
         if crash:
             raise KeyboardInterrupt
 
-    crashing = Stage("s", {"x": 1}, [src], [target], lambda r: work(r, True), resumable=True)
+    mark = target / "part"
+    crashing = Stage("s", {"x": 1}, [src], [target], lambda r: work(r, True), checkpoint=mark)
     with pytest.raises(KeyboardInterrupt):
         run_stage(tmp_path, crashing, log=lambda *_: None)
     assert not (tmp_path / STAMPS / "s.json").exists()
-    stage = Stage("s", {"x": 1}, [src], [target], work, resumable=True)
+    stage = Stage("s", {"x": 1}, [src], [target], work, checkpoint=mark)
     first = run_stage(tmp_path, stage, log=lambda *_: None)
     assert calls == [False, True] and not first.skipped and first.resumed  # continued
     assert run_stage(tmp_path, stage, log=lambda *_: None).skipped
     src.write_text("b")  # new input content: runs again from scratch
     assert not run_stage(tmp_path, stage, log=lambda *_: None).skipped and calls[-1] is False
-    changed = Stage("s", {"x": 2}, [src], [target], work, resumable=True)
+    changed = Stage("s", {"x": 2}, [src], [target], work, checkpoint=mark)
     assert not run_stage(tmp_path, changed, log=lambda *_: None).skipped
 
 
@@ -153,3 +154,21 @@ def test_presets_are_one_definition():
     assert QUICK.world_model == "quick" and QUICK.trials == 10
     assert QUICK.materials[0] == "gravel-0-64" and len(QUICK.materials) >= 3
     assert all(m in MATERIALS for p in PIPELINE_PRESETS.values() for m in p.materials)
+
+
+def test_a_training_stage_killed_half_way_continues_from_its_checkpoint(tiny):
+    from dreamfill.experiments.pipeline import stages
+    from dreamfill.experiments.stages import stage_key
+
+    out, _ = tiny
+    stage = next(s for s in stages(TINY, out) if s.name == "world_model")
+    key, _ = stage_key(stage.config, stage.inputs)
+    # killed after its last/ checkpoint and before its stamp: the run had been started with
+    # this key (`.started`), no stamp
+    (out / STAMPS / "world_model.json").unlink()
+    (out / STAMPS / "world_model.started").write_text(key)
+    again = run_pipeline(TINY, out, jobs=1, log=lambda *_: None)
+    assert again["resumed"] == ["world_model"]
+    assert not {"worksite", "label", "validation", "imitation"} - set(again["skipped"])
+    assert (out / STAMPS / "world_model.json").is_file()
+    assert not (out / STAMPS / "world_model.started").exists()

@@ -103,10 +103,13 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Every stage from the worksite recordings to report.md and results.json; a rerun
         skips the stages whose outputs exist for the same inputs and config."""
+        from tqdm import tqdm
+
         from dreamfill.experiments.pipeline import run_pipeline
         from dreamfill.experiments.presets import pipeline_preset
 
-        results = run_pipeline(pipeline_preset(preset), out, jobs=jobs or None, log=typer.echo)
+        # tqdm.write: stage messages above the pipeline's progress bar, not through it
+        results = run_pipeline(pipeline_preset(preset), out, jobs=jobs or None, log=tqdm.write)
         timings = ", ".join(f"{k} {v:.0f} s" for k, v in results["timings"].items())
         typer.echo(f"timings: {timings}")
         typer.echo(f"wrote {out / 'report.md'}, {out / 'results.json'} "

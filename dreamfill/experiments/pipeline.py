@@ -142,12 +142,13 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
               lambda _: simulate_fills(preset.imitation, imi)),
         Stage("world_model", {"preset": preset.world_model, "epochs": preset.world_model_epochs,
                               "preset_file": _file_text(preset.world_model)}, [fills], [wm],
-              lambda resume: _world_model(preset, fills, wm, resume), resumable=True),
+              lambda resume: _world_model(preset, fills, wm, resume),
+              checkpoint=wm / "last" / "meta.json"),
         Stage("eval_wm", {}, [wm, val], [out / "eval_wm"],
               lambda _: _eval_wm(wm, val, out / "eval_wm")),
         Stage("wm_controller", preset.agent, [wm, fills], [agent],
               lambda resume: train_agent(wm, fills, agent, preset.agent, resume=resume),
-              resumable=True),
+              checkpoint=agent / "last" / "meta.json"),
         Stage("baseline", preset.il, [imi], [il], lambda _: train_il(imi, il, preset.il)),
         Stage("baseline_rl", preset.finetune, [il], [il_rl],
               lambda _: finetune_il(il, il_rl, preset.finetune)),
@@ -194,7 +195,9 @@ def run_pipeline(preset: PipelinePreset, out: str | Path, jobs: int | None = Non
         bar.set_postfix_str(stage.name)
         run = run_stage(out, stage, log=log)
         runs.append(run)
-        log(f"{stage.name}: {'skipped' if run.skipped else 'done'} ({run.seconds:.0f} s)")
+        if not run.skipped:
+            resumed = " (resumed)" if run.resumed else ""
+            log(f"{stage.name}: done in {run.seconds:.0f} s{resumed}")
     results = collect(preset, out, runs, time.perf_counter() - t0)
     write_json_atomic(out / "results.json", results)
     write_report(results, out / "report.md")

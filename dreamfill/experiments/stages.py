@@ -5,8 +5,8 @@ the stage has written its outputs, `DIR/.stages/<stage>.json` is written atomica
 key, the inputs' hashes, the outputs and the seconds the work took. On the next run the stage
 is skipped when the stamp's key equals the new key and every output exists; otherwise its
 outputs are removed and it runs again. A stage killed half-way has no stamp: it runs again,
-from its own `last/` checkpoint where it can resume (`Stage.resumable`), since
-`.stages/<stage>.started` records the key it was started with.
+from its own checkpoint where it left one (`Stage.checkpoint`, e.g. `last/` of train-wm and
+train-agent) and was started with the same key (`.stages/<stage>.started` records it).
 """
 
 from __future__ import annotations
@@ -64,8 +64,8 @@ class Stage:
     outputs: Sequence[Path]
     work: Callable[[bool], Any]
     """Does the work; called with `resume` (True: continue a checkpoint left by a crash)."""
-    resumable: bool = False
-    """The work can continue from a checkpoint it left in its outputs."""
+    checkpoint: Path | None = None
+    """A file the work leaves when it can continue after a crash (e.g. `last/meta.json`)."""
     extra: dict = field(default_factory=dict)
 
 
@@ -109,10 +109,10 @@ def run_stage(root: Path, stage: Stage, log: Callable[[str], None] = print) -> S
             return StageRun(stage.name, True, float(stamp["seconds"]))
         stamp_path.unlink()
     resume = (
-        stage.resumable
+        stage.checkpoint is not None
         and started_path.is_file()
         and started_path.read_text().strip() == key
-        and any(Path(p).exists() for p in stage.outputs)
+        and Path(stage.checkpoint).is_file()
     )
     if not resume:
         for p in stage.outputs:
