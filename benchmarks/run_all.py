@@ -40,6 +40,15 @@ BENCHMARKS = {
 }  # fmt: skip
 
 
+STAGE_ORDER = ["worksite", "label", "validation", "imitation", "world_model", "eval_wm",
+               "wm_controller", "baseline", "baseline_rl", "field", "dream"]
+"""The pipeline's stage order (field_test_* and dream_test_* by their prefix)."""
+LOAD: dict[str, float] = {}
+"""Benchmark name → the 1-minute load average when it started (other work on the machine)."""
+FAILURES: dict[str, str] = {}
+"""Benchmark name → the last line of its error output, for the ones that failed this run."""
+
+
 def run(name: str, quick: bool, out_dir: Path) -> tuple[dict | None, float, str]:
     script, full, short, writes_json = BENCHMARKS[name]
     path = out_dir / f"{name}.json"
@@ -48,12 +57,15 @@ def run(name: str, quick: bool, out_dir: Path) -> tuple[dict | None, float, str]
         cmd += ["--json", str(path)]
     env = os.environ | {"OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1"),
                         "MKL_NUM_THREADS": os.environ.get("MKL_NUM_THREADS", "1")}  # fmt: skip
+    LOAD[name] = os.getloadavg()[0]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     seconds = time.perf_counter() - t0
     shown = " ".join(["python", f"benchmarks/{script}", *cmd[2:]])
     if proc.returncode != 0:
         print(f"{name}: FAILED ({proc.returncode})\n{proc.stderr[-2000:]}", file=sys.stderr)
+        lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+        FAILURES[name] = lines[-1] if lines else f"exit code {proc.returncode}"
         return None, seconds, shown
     if not writes_json:  # the JSON object the script prints last
         text = proc.stdout[proc.stdout.rfind("\n{") + 1 :] if "\n{" in proc.stdout else proc.stdout
@@ -96,6 +108,10 @@ def rows(results: dict) -> list[tuple[str, str, object, str, str]]:
          "<= 0.5", "11"),
         ("tick_latency", "receive → tick → send p99 [ms]", _get(tl, "bus", "p99_ms"), "<= 1",
          "11"),
+        ("tick_latency", "torch tick p99, thread CPU time [ms]", _get(tl, "torch", "cpu_p99_ms"),
+         "— (what the tick costs without the scheduler's wait)", "11"),
+        ("tick_latency", "onnxruntime tick p99, thread CPU time [ms]",
+         _get(tl, "onnxruntime", "cpu_p99_ms"), "—", "11"),
     ]  # fmt: skip
     for s in (ws or {}).get("sessions", []):
         tag = f"site {s['site']} {s['machine']}, {s['hours']} h"
@@ -151,14 +167,22 @@ def write_markdown(results, seconds, commands, pipeline: dict | None, quick: boo
         lines += ["", f"## Pipeline stage timings (`{pipeline['source']}`, preset "
                   f"`{pipeline['preset']}`, {pipeline['date']}; copied from that run)", "",
                   "| stage | seconds |", "|---|---|"]  # fmt: skip
-        lines += [f"| {k} | {v:.0f} |" for k, v in pipeline["timings"].items()]
+        order = sorted(pipeline["timings"], key=lambda k: STAGE_ORDER.index(k.split("_test_")[0])
+                       if k.split("_test_")[0] in STAGE_ORDER else len(STAGE_ORDER))
+        lines += [f"| {k} | {pipeline['timings'][k]:.0f} |" for k in order]
         total = sum(pipeline["timings"].values())
         lines += [f"| **all stages** | **{total:.0f}** (goal for `quick`: ≤ 1 800 s with "
                   "set-up, issue 12) |"]  # fmt: skip
     else:
         lines += ["", "Pipeline stage timings: no `results.json` given (run `make demo` first)."]
-    lines += ["", "## Commands", "", "| benchmark | command | wall seconds |", "|---|---|---|"]
-    lines += [f"| {n} | `{commands[n]}` | {seconds[n]:.0f} |" for n in commands]
+    if FAILURES:
+        lines += ["", "## Failed (their figures above read 'not run')", ""]
+        lines += [f"- **{n}**: `{err}`" for n, err in FAILURES.items()]
+    lines += ["", "## Commands", "",
+              "| benchmark | command | wall seconds | load average at its start |",
+              "|---|---|---|---|"]  # fmt: skip
+    lines += [f"| {n} | `{commands[n]}` | {seconds[n]:.0f} | {LOAD.get(n, float('nan')):.1f} |"
+              for n in commands]  # fmt: skip
     path.write_text("\n".join(lines) + "\n")
 
 

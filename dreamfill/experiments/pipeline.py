@@ -60,14 +60,22 @@ def _label(worksite: Path, out: Path) -> None:
     })  # fmt: skip
 
 
-def _world_model(preset: PipelinePreset, data: Path, out: Path, resume: bool) -> None:
-    from dreamfill.logs.fills import read_fills
-    from dreamfill.worldmodel.presets import load_preset, preset_toml
-    from dreamfill.worldmodel.train import train
+def world_model_configs(preset: PipelinePreset):
+    """(ModelConfig, TrainConfig) the preset's world model trains with."""
+    from dreamfill.worldmodel.presets import load_preset
 
     model_cfg, train_cfg = load_preset(preset.world_model)
     if preset.world_model_epochs is not None:
         train_cfg = dataclasses.replace(train_cfg, max_epochs=preset.world_model_epochs)
+    return model_cfg, train_cfg
+
+
+def _world_model(preset: PipelinePreset, data: Path, out: Path, resume: bool) -> None:
+    from dreamfill.logs.fills import read_fills
+    from dreamfill.worldmodel.presets import preset_toml
+    from dreamfill.worldmodel.train import train
+
+    model_cfg, train_cfg = world_model_configs(preset)
     train(read_fills(data), model_cfg, train_cfg, out, resume=resume, source=str(data),
           extra={"preset": str(preset.world_model)})  # fmt: skip
     (out / "preset.toml").write_text(preset_toml(model_cfg, train_cfg))
@@ -124,8 +132,11 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
     from dreamfill.agents.baseline import train_il
     from dreamfill.agents.finetune import finetune_il
     from dreamfill.agents.wm import train_agent
+    from dreamfill.logs.label import LabelConfig
     from dreamfill.logs.worksite import simulate_fills
+    from dreamfill.worldmodel.evaluate import EvalConfig
 
+    model_cfg, train_cfg = world_model_configs(preset)
     ws, data, models = out / "worksite", out / "data", out / "models"
     fills, val = data / "fills.parquet", data / "validation.parquet"
     imi = data / "imitation.parquet"
@@ -135,16 +146,16 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
     s = [
         Stage("worksite", preset.worksite, [], [ws],
               lambda _: _worksite(preset.worksite, ws, jobs)),
-        Stage("label", {}, [ws], [fills], lambda _: _label(ws, fills)),
+        Stage("label", LabelConfig(), [ws], [fills], lambda _: _label(ws, fills)),
         Stage("validation", preset.validation, [], [val, side(val)],
               lambda _: simulate_fills(preset.validation, val)),
         Stage("imitation", preset.imitation, [], [imi, side(imi)],
               lambda _: simulate_fills(preset.imitation, imi)),
-        Stage("world_model", {"preset": preset.world_model, "epochs": preset.world_model_epochs,
-                              "preset_file": _file_text(preset.world_model)}, [fills], [wm],
+        Stage("world_model", {"preset": preset.world_model, "model": model_cfg,
+                              "train": train_cfg}, [fills], [wm],
               lambda resume: _world_model(preset, fills, wm, resume),
               checkpoint=wm / "last" / "meta.json"),
-        Stage("eval_wm", {}, [wm, val], [out / "eval_wm"],
+        Stage("eval_wm", EvalConfig(), [wm, val], [out / "eval_wm"],
               lambda _: _eval_wm(wm, val, out / "eval_wm")),
         Stage("wm_controller", preset.agent, [wm, fills], [agent],
               lambda resume: train_agent(wm, fills, agent, preset.agent, resume=resume),
@@ -168,12 +179,6 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
                        [d / "results.json"],
                        lambda _, m=m, d=d: _dream_test(preset, m, models, [val, imi, fills], d)))
     return s
-
-
-def _file_text(spec: str) -> str | None:
-    """A TOML preset file's text (so editing it reruns the stage); None for a name."""
-    p = Path(spec)
-    return p.read_text() if spec.endswith(".toml") and p.is_file() else None
 
 
 def run_pipeline(preset: PipelinePreset, out: str | Path, jobs: int | None = None,
