@@ -10,7 +10,7 @@ from dreamfill.experiments.fieldtest import FieldTestConfig, field_test
 from dreamfill.experiments.pipeline import run_pipeline
 from dreamfill.experiments.presets import PIPELINE_PRESETS, QUICK, TINY
 from dreamfill.experiments.stages import STAMPS, Stage, run_stage
-from dreamfill.field import MATERIALS
+from dreamfill.field import MACHINES, MATERIALS
 
 CONTROLLERS = ("operator", "baseline", "baseline_rl", "wm_controller")
 
@@ -96,13 +96,16 @@ def test_stage_stamp_key_resume_and_invalidation(tmp_path):
     assert not run_stage(tmp_path, changed, log=lambda *_: None).skipped
 
 
-def test_field_test_takes_a_toml_material_like_a_catalogue_name(tmp_path):
+def test_field_test_takes_toml_material_and_machine_like_catalogue_names(tmp_path):
     mine = tmp_path / "my-gravel.toml"
     mine.write_text(MATERIALS["gravel-0-64"].to_toml().replace("gravel-0-64", "my-gravel"))
+    loader = tmp_path / "my-loader.toml"
+    loader.write_text(MACHINES["L576"].to_toml().replace('"L576"', '"my-loader"'))
     cfg = dict(controllers=("operator",), trials=1, seed=3)
-    a = field_test(FieldTestConfig(material=str(mine), **cfg), None, tmp_path / "a")
+    a = field_test(FieldTestConfig(material=str(mine), machine=str(loader), **cfg), None,
+                   tmp_path / "a")  # fmt: skip
     b = field_test(FieldTestConfig(material="gravel-0-64", **cfg), None, tmp_path / "b")
-    assert a["config"]["material"] == "my-gravel"
+    assert a["config"]["material"] == "my-gravel" and a["config"]["machine"] == "my-loader"
     # the same properties and seeds: the same fillings
     same = b["controllers"]["operator"]["mass"]
     assert a["controllers"]["operator"]["mass"] == pytest.approx(same)
