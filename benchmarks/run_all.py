@@ -52,6 +52,7 @@ FAILURES: dict[str, str] = {}
 def run(name: str, quick: bool, out_dir: Path) -> tuple[dict | None, float, str]:
     script, full, short, writes_json = BENCHMARKS[name]
     path = out_dir / f"{name}.json"
+    path.unlink(missing_ok=True)  # never read an earlier run's figures as this run's
     cmd = [sys.executable, str(HERE / script), *(short if quick else full)]
     if writes_json:
         cmd += ["--json", str(path)]
