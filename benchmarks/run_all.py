@@ -159,8 +159,14 @@ def write_markdown(results, seconds, commands, pipeline: dict | None, quick: boo
         ("**Quick run** (`make bench QUICK=1`, `--quick`): fewer steps and repeats; the "
          "figures are noisier than a full `make bench`." if quick else
          "Full run (`make bench`)."),
-        "", "| benchmark | figure | measured | goal | | issue |", "|---|---|---|---|---|---|",
     ]  # fmt: skip
+    busy = max(LOAD.values(), default=0.0)
+    if busy > (os.cpu_count() or 1):
+        lines += ["", f"**The machine was busy**: the 1-minute load average reached {busy:.1f} on "
+                  f"{os.cpu_count()} CPUs at the start of a benchmark (see the last table). "
+                  "Rates that use both cores (dream, world model) and wall-clock latencies are "
+                  "then far from what the same code does on a quiet machine; rerun them idle."]
+    lines += ["", "| benchmark | figure | measured | goal | | issue |", "|---|---|---|---|---|---|"]
     for bench, figure, value, goal, issue in rows(results):
         lines.append(f"| {bench} | {figure} | {_fmt(value)} | {goal} | {_met(value, goal)} | "
                      f"{issue} |")  # fmt: skip
