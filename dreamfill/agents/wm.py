@@ -165,12 +165,13 @@ class AgentConfig:
 AGENT_PRESETS: dict[str, AgentConfig] = {
     # The paper's 30 000 episodes; best/ by the dream's reward.
     "paper": AgentConfig(),
-    # The quick pipeline's (issue 10's end-to-end check, `dream` world-model preset): 3 000
-    # episodes (about 1.5 min on one shared core), the field on the training piles every
-    # 1 000 and before PPO; best/ by that field evaluation. On field v2 PPO still finds a
-    # quick curl-back that the dream overrates (7.0 t promised, 3.5 t weighed), so best/ is
-    # the imitated policy; last/ is PPO's.
-    "quick": AgentConfig(episodes=3000, eval_every=1000, field_fillings=6, select="field"),
+    # The quick pipeline's: 3 000 episodes (about 1.5 min on one shared core), the field on
+    # the training piles every 1 000 episodes and before PPO (the Fig. 13 gap), best/ by the
+    # dream's reward, as in the paper: the controller is trained and chosen in the dream alone.
+    # On field v2 PPO finds a quick curl-back that the dream overrates (7.0 t promised, 3.5 t
+    # weighed); `select="field"` would instead keep the imitated start, which is not a
+    # controller trained in the dream.
+    "quick": AgentConfig(episodes=3000, eval_every=1000, field_fillings=6),
 }
 """Named agent configurations (the pipeline's presets point here)."""
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 from dreamfill.agents.baseline import ILConfig
 from dreamfill.agents.finetune import FinetuneConfig
-from dreamfill.agents.wm import AgentConfig
+from dreamfill.agents.wm import AGENT_PRESETS, AgentConfig
 from dreamfill.errors import ConfigError
 from dreamfill.logs.worksite import PRESETS as WORKSITE_PRESETS
 from dreamfill.logs.worksite import FillsConfig, WorksiteConfig
@@ -95,20 +95,18 @@ TINY = PipelinePreset(
 QUICK = PipelinePreset(
     name="quick",
     worksite=WORKSITE_PRESETS["quick"],
-    # The recipe: the lead sets these two fields (a world-model preset name or TOML file, and
-    # PPO's settings); today's `quick` world model and the AgentConfig defaults (30 000
-    # episodes, Table 1).
+    # The recipe: a world-model preset name or TOML file, and PPO's settings.
     world_model="quick",
-    agent=AgentConfig(),
+    agent=AGENT_PRESETS["quick"],
 )
-"""`make demo`: ~1 000 recorded fillings, the 64-unit world model, PPO with the AgentConfig
-defaults, 10 trials on three materials."""
+"""`make demo`: ~1 000 recorded fillings, the 64-unit world model, PPO (Table 1) for 3 000
+dream episodes from the imitated start, 10 trials on three materials."""
 
 PAPER = PipelinePreset(
     name="paper",
     worksite=WORKSITE_PRESETS["paper"],
     world_model="paper",
-    agent=AgentConfig(),
+    agent=AGENT_PRESETS["paper"],
 )
 """The paper's scale: ~20 000 fillings, 512 LSTM units, 30 000 PPO episodes (Table 1)."""
 

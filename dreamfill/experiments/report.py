@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from dreamfill.experiments.dreamtest import compare
+from dreamfill.field import FIELD_VERSION
 from dreamfill.savedmodel import write_text_atomic
 
 PAPER = {
@@ -94,6 +95,7 @@ def collect(preset, out: Path, runs, total_seconds: float) -> dict:
     test = preset.materials[0]
     return {
         "preset": preset.name,
+        "field_version": FIELD_VERSION,
         "config": dataclasses.asdict(preset),
         "machine": {"platform": platform.platform(), "processor": platform.processor(),
                     "python": platform.python_version()},  # fmt: skip
@@ -134,7 +136,8 @@ def priming(results: dict, material: str) -> str:
 def write_report(results: dict, path: Path) -> None:
     """report.md: headline table beside the paper, per-material tables, figures, timings."""
     lines = [f"# dreamfill pipeline report — preset `{results['preset']}`", "",
-             f"{results['date']}, {results['machine']['platform']}.", ""]  # fmt: skip
+             f"{results['date']}, {results['machine']['platform']}, field version "
+             f"{results.get('field_version', '?')}.", ""]  # fmt: skip
     wm = results["world_model"]
     agent = results["agent"]
     test = next(iter(results["config"]["materials"]))

@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from dreamfill.errors import ConfigError, UserError
 from dreamfill.field import (
+    FIELD_VERSION,
     MACHINES,
     MATERIALS,
     OPERATORS,
@@ -357,6 +358,7 @@ def simulate_worksite(config: WorksiteConfig, out: str | Path, progress: bool = 
     piles.write_parquet(tmp)
     tmp.replace(side[0])
     info = {
+        "field_version": FIELD_VERSION,
         "config": asdict(config),
         "logs": [d.name for d in days],
         "samples": running,
@@ -499,6 +501,7 @@ def simulate_fills(config: FillsConfig, out: str | Path, progress: bool = True) 
     fills = pl.concat(frames)
     write_fills(fills, out)
     tmp = out.with_name(f".{out.stem}.json.tmp")
-    tmp.write_text(json.dumps({"config": asdict(config), "fillings": fid}, indent=2))
+    meta = {"field_version": FIELD_VERSION, "config": asdict(config), "fillings": fid}
+    tmp.write_text(json.dumps(meta, indent=2))
     tmp.replace(out.with_suffix(".json"))
     return fills
