@@ -84,7 +84,8 @@ def infer_rate(model: WorldModel, batch: int, min_time: float, reps: int = 50) -
     """Single-sample steps per second of `step` at a batch size (loops of `reps` ticks)."""
     dtype = model.head.weight.dtype
     x = torch.randn(batch, N_INPUTS, dtype=dtype)
-    state0 = model.initial_state(batch)  # float32 state, also for bf16 weights
+    # the state in the weights' precision: the LSTM cell (`WorldModel.cell`) takes one dtype
+    state0 = tuple(s.to(dtype) for s in model.initial_state(batch))
 
     def run() -> None:
         state = state0
