@@ -175,3 +175,19 @@ def test_a_training_stage_killed_half_way_continues_from_its_checkpoint(tiny):
     assert not {"worksite", "label", "validation", "imitation"} - set(again["skipped"])
     assert (out / STAMPS / "world_model.json").is_file()
     assert not (out / STAMPS / "world_model.started").exists()
+
+
+def test_a_new_field_version_makes_the_field_stages_stale(tmp_path, monkeypatch):
+    import dreamfill.field
+    from dreamfill.experiments.pipeline import stages
+    from dreamfill.experiments.stages import stage_key
+
+    def keys():
+        return {s.name: stage_key(s.config, [])[0] for s in stages(TINY, tmp_path)}
+
+    before = keys()
+    monkeypatch.setattr(dreamfill.field, "FIELD_VERSION", "test-next")
+    after = keys()
+    changed = {n for n in before if before[n] != after[n]}
+    on_field = {"worksite", "validation", "imitation", "wm_controller", "baseline_rl"}
+    assert on_field | {f"field_test_{m}" for m in TINY.materials} == changed

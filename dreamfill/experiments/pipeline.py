@@ -132,6 +132,7 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
     from dreamfill.agents.baseline import train_il
     from dreamfill.agents.finetune import finetune_il
     from dreamfill.agents.wm import train_agent
+    from dreamfill.field import FIELD_VERSION
     from dreamfill.logs.label import LabelConfig
     from dreamfill.logs.worksite import simulate_fills
     from dreamfill.worldmodel.evaluate import EvalConfig
@@ -143,13 +144,19 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
     wm, agent, il, il_rl = (models / n for n in ("world_model", "wm_controller", "baseline",
                                                   "baseline_rl"))  # fmt: skip
     side = lambda p: p.with_suffix(".json")  # noqa: E731
+
+    def on_field(config):
+        """The key of a stage that runs the field holds the field's version: a new field
+        makes everything recorded or measured on the old one stale."""
+        return {"field_version": FIELD_VERSION, "config": config}
+
     s = [
-        Stage("worksite", preset.worksite, [], [ws],
+        Stage("worksite", on_field(preset.worksite), [], [ws],
               lambda _: _worksite(preset.worksite, ws, jobs)),
         Stage("label", LabelConfig(), [ws], [fills], lambda _: _label(ws, fills)),
-        Stage("validation", preset.validation, [], [val, side(val)],
+        Stage("validation", on_field(preset.validation), [], [val, side(val)],
               lambda _: simulate_fills(preset.validation, val)),
-        Stage("imitation", preset.imitation, [], [imi, side(imi)],
+        Stage("imitation", on_field(preset.imitation), [], [imi, side(imi)],
               lambda _: simulate_fills(preset.imitation, imi)),
         Stage("world_model", {"preset": preset.world_model, "model": model_cfg,
                               "train": train_cfg}, [fills], [wm],
@@ -157,11 +164,11 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
               checkpoint=wm / "last" / "meta.json"),
         Stage("eval_wm", EvalConfig(), [wm, val], [out / "eval_wm"],
               lambda _: _eval_wm(wm, val, out / "eval_wm")),
-        Stage("wm_controller", preset.agent, [wm, fills], [agent],
+        Stage("wm_controller", on_field(preset.agent), [wm, fills], [agent],
               lambda resume: train_agent(wm, fills, agent, preset.agent, resume=resume),
               checkpoint=agent / "last" / "meta.json"),
         Stage("baseline", preset.il, [imi], [il], lambda _: train_il(imi, il, preset.il)),
-        Stage("baseline_rl", preset.finetune, [il], [il_rl],
+        Stage("baseline_rl", on_field(preset.finetune), [il], [il_rl],
               lambda _: finetune_il(il, il_rl, preset.finetune)),
     ]  # fmt: skip
     controllers = [wm, agent, il, il_rl]
@@ -169,7 +176,7 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
         cfg = {"trials": preset.trials, "machine": preset.machine, "operator": preset.operator,
                "seed": preset.seed, "material": m}  # fmt: skip
         d = out / "field_test" / m
-        s.append(Stage(f"field_test_{m}", cfg, controllers[1:], [d / "results.json"],
+        s.append(Stage(f"field_test_{m}", on_field(cfg), controllers[1:], [d / "results.json"],
                        lambda _, m=m, d=d: _field_test(preset, m, models, d)))  # fmt: skip
     for m in preset.materials:
         cfg = {"dreams": preset.dreams, "operator": preset.operator, "seed": preset.seed,
