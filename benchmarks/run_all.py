@@ -30,7 +30,9 @@ BENCHMARKS = {
     "label": ("label_speed.py", ["--hours", "1", "--repeat", "20"],
               ["--hours", "0.25", "--repeat", "8", "--runs", "2"], False),
     "worksite": ("worksite_speed.py", ["--hours", "2"], ["--hours", "0.25"], False),
-    "worldmodel": ("worldmodel_speed.py", [], ["--presets", "paper", "--min-time", "0.7"], True),
+    # both cores, as issue 4's training goals are stated (the dream benchmark sets its own 2)
+    "worldmodel": ("worldmodel_speed.py", ["--threads", "2"],
+                   ["--presets", "paper", "--min-time", "0.7", "--threads", "2"], True),
     "dream": ("dream_speed.py", ["--compile"],
               ["--sizes", "1,256", "--trials", "1", "--seconds", "0.7",
                "--agreement-dreams", "200", "--agreement-seeds", "2"], True),
