@@ -123,6 +123,38 @@ def reward(mass: Any, filled: Any, w1: float = W1) -> Any:
         return np.where(filled, np.minimum(mass / w1, 1.0), 0.0)
 
 
+def progress_step(
+    best_lift: Any, best_tilt: Any, travel: Any, travel_mark: Any,
+    lift: Any, tilt: Any, v: Any, dt: float = DT,
+) -> tuple[Any, Any, Any, Any, Any]:  # fmt: skip
+    """One loading sample of the progress rule (module docstring), NumPy or torch.
+
+    The markers (best theta_lift and theta_tilt [deg] since the last progress, travel and the
+    travel at the last progress [m]) and the sample's lift, tilt [deg] and wheel speed [m/s]
+    broadcast. Returns (moved, best_lift, best_tilt, travel, travel_mark): whether this sample
+    is progress, and the markers after it. The cycle and the dream (`dream.core`) both step it.
+    """
+    xp = _array_module(lift)
+    travel = travel + xp.where(v > V_STILL, v, 0.0 * v) * dt
+    moved = (
+        (lift - best_lift > PROGRESS_ANGLE)
+        | (tilt - best_tilt > PROGRESS_ANGLE)
+        | (travel - travel_mark > PROGRESS_TRAVEL)
+    )
+    best_lift = xp.where(moved, xp.maximum(best_lift, lift), best_lift)
+    best_tilt = xp.where(moved, xp.maximum(best_tilt, tilt), best_tilt)
+    travel_mark = xp.where(moved, travel, travel_mark)
+    return moved, best_lift, best_tilt, travel, travel_mark
+
+
+def _array_module(x: Any) -> Any:
+    if hasattr(x, "clamp"):  # torch
+        import torch
+
+        return torch
+    return np
+
+
 class CycleState(NamedTuple):
     """Cycle state of N machines: arrays [N]. Times in seconds since the cycle start."""
 
@@ -242,20 +274,14 @@ def cycle_step(
 
     load = phase == Phase.LOADING
     was_loading = load & ~pen
-    step_travel = np.where(v > V_STILL, v, 0.0) * dt
-    travel = np.where(pen, 0.0, np.where(was_loading, state.travel + step_travel, state.travel))
-    best_lift = np.where(pen, lift, state.best_lift)
-    best_tilt = np.where(pen, tilt, state.best_tilt)
-    travel_mark = np.where(pen, 0.0, state.travel_mark)
-    gain = (
-        (lift - best_lift > PROGRESS_ANGLE)
-        | (tilt - best_tilt > PROGRESS_ANGLE)
-        | (travel - travel_mark > PROGRESS_TRAVEL)
+    old = (state.best_lift, state.best_tilt, state.travel, state.travel_mark)
+    moved, *marks = progress_step(*old, lift, tilt, v, dt)
+    moved &= was_loading
+    fresh = (lift, tilt, 0.0, 0.0)  # at penetration
+    best_lift, best_tilt, travel, travel_mark = (
+        np.where(pen, f, np.where(was_loading, m, o))
+        for f, m, o in zip(fresh, marks, old, strict=True)
     )
-    moved = was_loading & gain
-    best_lift = np.where(moved, np.maximum(best_lift, lift), best_lift)
-    best_tilt = np.where(moved, np.maximum(best_tilt, tilt), best_tilt)
-    travel_mark = np.where(moved, travel, travel_mark)
     t_progress[moved] = t[moved]
 
     filled = load & reached_exit(tilt, theta_tilt_exit)

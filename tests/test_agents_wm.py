@@ -273,3 +273,30 @@ def test_select_by_the_field_evaluates_the_policy_before_ppo(data):
     assert best["eval"]["field_reward"] == evals["field_reward"].max()
     with pytest.raises(ConfigError, match="select"):
         train_agent(root / "wm", path, root / "bad", AgentConfig(field_fillings=0, select="field"))
+
+
+def test_restarts_keep_the_run_the_dream_rates_best(data):
+    """restarts = 3: three PPO seeds in restarts/seed-S/; the one with the highest last dream
+    evaluation reward is copied to the directory as the controller, the choice recorded."""
+    root, path, _ = data
+    out = root / "agent-restarts"
+    config = AgentConfig(episodes=2, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
+                         field_fillings=0, restarts=3, seed=5)  # fmt: skip
+    r = train_agent(root / "wm", path, out, config, progress=False)
+    info = json.loads((out / "restarts.json").read_text())
+    runs = info["runs"]
+    assert [x["seed"] for x in runs] == [5, 6, 7] and sum(x["chosen"] for x in runs) == 1
+    won = next(x for x in runs if x["chosen"])
+    assert won["dream_reward"] == max(x["dream_reward"] for x in runs)
+    assert r.evals[-1]["dream_reward"] == won["dream_reward"]
+    for x in runs:
+        assert (out / "restarts" / f"seed-{x['seed']}" / "last" / "meta.json").is_file()
+    chosen = out / "restarts" / f"seed-{won['seed']}"
+    for name in ("eval.csv", "curves.csv"):
+        assert (out / name).read_bytes() == (chosen / name).read_bytes()
+    assert json.loads((out / "last" / "config.json").read_text())["agent"]["seed"] == won["seed"]
+    assert isinstance(load_wm_controller(out / "last"), WMController)
+    again = train_agent(root / "wm", path, out, config, resume=True, progress=False)
+    assert again.evals[-1]["dream_reward"] == won["dream_reward"]  # resumed runs were done
+    with pytest.raises(CheckpointError, match="not empty"):
+        train_agent(root / "wm", path, out, config, progress=False)

@@ -126,7 +126,7 @@ def test_dream_step_is_the_world_models_step(fills, norm, residual):
     d = env.dreamer
     dream = env._dream
     a = torch.tensor([[0.3, -0.2, 0.7]])
-    new, _, _ = d.act(dream, a, None, steps=1)
+    new, *_ = d.act(dream, a, None, steps=1)
     t = dream.k.to(torch.float32) * DT
     inputs = norm.inputs(norm.decode_obs(dream.x), a, t)
     mix, (h, c) = model.step(inputs, (dream.h[None], dream.c[None]))
@@ -219,6 +219,51 @@ def test_time_limit_truncates_at_22_5_s_or_fails(fills, norm):
         assert (terminated, truncated) == (
             (False, True) if time_limit == "truncate" else (True, False)
         )
+
+
+def still_fills(rise: int, length: int = 60) -> pl.DataFrame:
+    """Fillings on a standing machine (v = 0): the boom rises 1° a sample for `rise` samples,
+    then nothing moves."""
+    out = synthetic_fills(n=3).with_columns(
+        v=pl.lit(0.0, dtype=pl.Float32), theta_tilt=pl.lit(10.0, dtype=pl.Float32)
+    )
+    j = out.select(pl.int_range(pl.len()).over("fill_id")).to_series()
+    return out.with_columns(theta_lift=(2.0 + j.clip(upper_bound=rise)).cast(pl.Float32))
+
+
+@pytest.mark.parametrize("rise", [0, 20])
+def test_no_progress_for_2_s_ends_the_dream_as_the_cycle_does(norm, rise):
+    """A dream whose x̂ stops moving is stuck at the sample the cycle (`cycle_step`, on the
+    same samples) calls stuck, counted from the latest progress in the primed span: reward 0,
+    terminated, info["stuck"]."""
+    from dreamfill.cycle import cycle_init, cycle_step
+
+    data = still_fills(rise)
+    model = random_model(hidden=8, residual=True)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.zero_()  # Δx̂ = 0: the dream holds the last primed sample
+    times = []
+    for n in (1, 3):
+        env = BatchedDreamEnv(n, model, data, 0.0, normalizer=norm, seed=0, prime_ticks=30)
+        env.reset()
+        for _ in range(40):
+            _, r, dones, infos = env.step(np.tile([[0.5, 0.5, 0.5]], (n, 1)))
+            if dones.all():
+                break
+        assert dones.all() and all(i["stuck"] for i in infos) and (r == 0).all()
+        times += [i["loading_time"] for i in infos]
+    one = data.filter(pl.col("fill_id") == data["fill_id"][0]).head(30)
+    obs = one.select(OBSERVATIONS).to_numpy()
+    obs = np.concatenate([obs, np.repeat(obs[-1:], 400, 0)])  # what the still dream shows
+    obs[0, OBSERVATIONS.index("f_lift")] = 1e6  # the cycle's penetration at sample 0
+    state = cycle_init(1)
+    for k in range(len(obs)):
+        state, ev = cycle_step(state, obs[k : k + 1])
+        if ev.stuck[0]:
+            break
+    assert k == rise + 134  # the latest progress, then STUCK_TIME (134 samples of 15 ms)
+    assert times == pytest.approx([k * DT] * 4)
 
 
 # --- the batched dream -------------------------------------------------------------------

@@ -44,9 +44,9 @@ def _dream_replay(dreamer: Dreamer, fills, i: int, seqs: Sequences) -> np.ndarra
     act = torch.tensor(rows.select(ACTIONS).to_numpy(), dtype=torch.float32)
     xs = []
     for t in range(p, n - 1):
-        dream, exited, limited = dreamer.act(dream, act[t : t + 1], None, steps=1)
+        dream, exited, stuck, limited = dreamer.act(dream, act[t : t + 1], None, steps=1)
         xs.append(dream.x[0].clone())
-        if bool(exited[0] | limited[0]):
+        if bool(exited[0] | stuck[0] | limited[0]):
             break
     return seqs.normalizer.decode_obs(torch.stack(xs)).numpy()
 

@@ -24,8 +24,9 @@ def tiny(tmp_path_factory):
 
 def test_tiny_pipeline_writes_the_layout_and_results(tiny):
     out, results = tiny
+    explore = [f"data/explore-{c.material}.parquet" for c in TINY.explore]
     for p in ("data/fills.parquet", "data/validation.parquet", "data/imitation.parquet",
-              "report.md", "results.json", "field_test/gravel-0-64/results.json",
+              *explore, "report.md", "results.json", "field_test/gravel-0-64/results.json",
               "field_test/gravel-0-64/fig14.png", "field_test/gravel-0-64/fig15.png"):
         assert (out / p).is_file(), p
     for name in ("world_model", "wm_controller", "baseline", "baseline_rl"):
@@ -37,7 +38,10 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
         assert r["trials"] == TINY.trials and 0 <= r["successes"] <= r["trials"]
         assert 0 < r["mass_mean"] < 20_000 and r["time_mean"] >= 0
     assert saved["world_model"]["mass_mape"] > 0
-    assert set(saved["timings"]) >= {"worksite", "label", "world_model", "wm_controller",
+    assert TINY.explore  # the exploring operators' stage runs too
+    wm_meta = json.loads((out / "models/world_model/best/meta.json").read_text())
+    assert "explore-" in json.dumps(wm_meta)  # the world model learnt from them
+    assert set(saved["timings"]) >= {"worksite", "label", "explore", "world_model", "wm_controller",
                                      "baseline", "baseline_rl", "field_test_gravel-0-64",
                                      "dream_test_gravel-0-64"}  # fmt: skip
     assert set(saved["dream_test"]["gravel-0-64"]) == set(CONTROLLERS)
@@ -154,7 +158,10 @@ def test_missing_model_directory_and_world_model_are_user_errors(tmp_path):
 
 def test_presets_are_one_definition():
     assert set(PIPELINE_PRESETS) == {"tiny", "quick", "paper"}
-    assert QUICK.world_model == "quick" and QUICK.trials == 10
+    from dreamfill.logs.worksite import explore_sets
+
+    assert QUICK.world_model == "dream" and QUICK.trials == 10
+    assert QUICK.explore == explore_sets()
     assert QUICK.materials[0] == "gravel-0-64" and len(QUICK.materials) >= 3
     assert all(m in MATERIALS for p in PIPELINE_PRESETS.values() for m in p.materials)
 
@@ -189,5 +196,6 @@ def test_a_new_field_version_makes_the_field_stages_stale(tmp_path, monkeypatch)
     monkeypatch.setattr(dreamfill.field, "FIELD_VERSION", "test-next")
     after = keys()
     changed = {n for n in before if before[n] != after[n]}
-    on_field = {"worksite", "validation", "imitation", "wm_controller", "baseline_rl"}
+    on_field = {"worksite", "validation", "imitation", "explore", "wm_controller",
+                "baseline_rl"}
     assert on_field | {f"field_test_{m}" for m in TINY.materials} == changed

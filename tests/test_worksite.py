@@ -148,3 +148,36 @@ def test_exploring_operators_vary_their_fillings(tmp_path):
     assert w["mass"].min() < 0.7 * p["mass"].min()
     with pytest.raises(Exception, match="explore"):
         simulate_fills(FillsConfig(**base, explore=1.5), tmp_path / "x.parquet", progress=False)
+
+
+def test_dithered_operators_excite_each_command_on_its_own(tmp_path):
+    """dither = p: in about a share p of the 225 ms steps, each command on its own is a
+    uniform random one held for the whole step (system-identification excitation), so the
+    commands decorrelate; the same seed gives the same fillings; 0 changes nothing."""
+    base = dict(machine="L576", operator="op-a", material="gravel-16-32", n=8, faces=4, seed=5)
+    plain = simulate_fills(FillsConfig(**base), tmp_path / "plain.parquet", progress=False)
+    zero = simulate_fills(FillsConfig(**base, dither=0.0), tmp_path / "zero.parquet",
+                          progress=False)  # fmt: skip
+    assert plain.equals(zero)
+    dith = simulate_fills(FillsConfig(**base, dither=0.5), tmp_path / "d.parquet", progress=False)
+    again = simulate_fills(FillsConfig(**base, dither=0.5), tmp_path / "d2.parquet",
+                           progress=False)  # fmt: skip
+    assert dith.equals(again)
+
+    def steps(f):  # each filling's commands in whole 225 ms steps from penetration
+        out = []
+        for _, g in f.group_by("fill_id", maintain_order=True):
+            a = g.select("u_tilt", "u_lift", "u_throttle").to_numpy()
+            n = len(a) // 15 * 15
+            out.append(a[:n].reshape(-1, 15, 3))
+        return np.concatenate(out)
+
+    d, p = steps(dith), steps(plain)
+    held = (np.ptp(d, axis=1) == 0).mean(0)  # a random command is exactly constant in its step
+    assert (held > 0.3).all() and (held < 0.8).all(), held
+    assert (np.ptp(p, axis=1) == 0).mean() < 0.1  # the operator's own commands carry OU noise
+    lift_tilt = [abs(np.corrcoef(x[:, 0, 0], x[:, 0, 1])[0, 1]) for x in (d, p)]
+    assert lift_tilt[0] < lift_tilt[1]
+    with pytest.raises(Exception, match="dither"):
+        simulate_fills(FillsConfig(**{**base, "operator": "random"}, dither=0.2),
+                       tmp_path / "r.parquet", progress=False)  # fmt: skip

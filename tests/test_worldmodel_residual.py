@@ -43,7 +43,9 @@ def norm(fills) -> Normalizer:
 
 
 def test_presets_keep_the_papers_absolute_targets():
-    assert not any(c.residual for c in MODEL_PRESETS.values())
+    """Only the `dream` preset predicts increments (measured to be what the dream needs);
+    `paper`, `quick` and `dreamfill` keep the paper's absolute targets."""
+    assert {n for n, c in MODEL_PRESETS.items() if c.residual} == {"dream"}
     assert ModelConfig().residual is False
 
 

@@ -113,9 +113,9 @@ def dream_from_start(dreamer: Dreamer, actor: torch.nn.Module | None, commands: 
             rows = [c[min(j, len(c) - 1)] for c in commands]
             a = torch.as_tensor(np.stack(rows), dtype=torch.float32)
         sent.append(a.numpy().copy())
-        dream, ex, lim = dreamer.act(dream, a.to(dreamer.device), dreamer.noise(
+        dream, ex, stuck, lim = dreamer.act(dream, a.to(dreamer.device), dreamer.noise(
             ACTION_REPEAT, n, gen), ACTION_REPEAT)  # fmt: skip
-        ex, lim = ex.cpu().numpy(), lim.cpu().numpy()
+        ex, lim = ex.cpu().numpy(), (stuck | lim).cpu().numpy()
         new = (ex | lim) & ~ended
         t_end[new] = dream.k.cpu().numpy()[new] * DT
         mass[new] = dreamer.mass_kg(dream)[new]

@@ -59,6 +59,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, replace
@@ -149,6 +150,11 @@ class AgentConfig:
     never the test pile)."""
     seed: int = 0
     """Seed of PPO, the dreams and the field evaluation."""
+    restarts: int = 1
+    """Independent PPO runs, seeds `seed` … `seed + restarts − 1` (in `DIR/restarts/seed-S/`);
+    the one whose last evaluation has the highest dream reward is the controller (copied to
+    `DIR`, the choice in `DIR/restarts.json`). Chosen in the dream alone, as `select`: one
+    PPO seed's outcome varies widely (see AGENT_PRESETS["quick"])."""
     device: str = "cpu"
     """Torch device of the dreams and the policy."""
 
@@ -168,10 +174,14 @@ AGENT_PRESETS: dict[str, AgentConfig] = {
     # The quick pipeline's: 3 000 episodes (about 1.5 min on one shared core), the field on
     # the training piles every 1 000 episodes and before PPO (the Fig. 13 gap), best/ by the
     # dream's reward, as in the paper: the controller is trained and chosen in the dream alone.
-    # On field v2 PPO finds a quick curl-back that the dream overrates (7.0 t promised, 3.5 t
-    # weighed); `select="field"` would instead keep the imitated start, which is not a
-    # controller trained in the dream.
-    "quick": AgentConfig(episodes=3000, eval_every=1000, field_fillings=6),
+    # From the operators' median command: on the `dream` world model (field 2.1) the imitated
+    # start curled back after 2.7 s and PPO stayed there (field 4.4 t in 2.6 s, the dream
+    # within 10 %), from the median command it reached 7.2 t in 5.3 s (dream 7.3 t, 4.9 s).
+    # Three restarts: on the pipeline's `dream` model three PPO seeds ended at 5.4, 7.5 and
+    # 6.2 t in the field (2.7, 7.5 and 3.5 s; dream 6.6, 7.9 and 6.8 t): the dream's reward
+    # ranked them as the field does, so the dream alone picks the run.
+    "quick": AgentConfig(episodes=3000, eval_every=1000, field_fillings=6,
+                         init_command="operator", restarts=3),  # fmt: skip
 }
 """Named agent configurations (the pipeline's presets point here)."""
 
@@ -533,6 +543,47 @@ def _make_ppo(env: Any, config: AgentConfig, tb_dir: Path, command: np.ndarray |
     return ppo
 
 
+RESTARTS = "restarts"
+"""Subdirectory of the restarts' own runs (`AgentConfig.restarts`)."""
+
+
+def _train_restarts(
+    model_dir: str | Path, data: str | Path, out: Path, config: AgentConfig, resume: bool,
+    progress: bool,
+) -> AgentResult:  # fmt: skip
+    """`config.restarts` PPO runs; the one the dream rates best becomes `out`'s controller."""
+    if not resume and out.exists() and any(out.iterdir()):
+        raise CheckpointError(f"{out}: exists and is not empty; pick another --out or --resume")
+    results = []
+    for k in range(config.restarts):
+        run = out / RESTARTS / f"seed-{config.seed + k}"
+        again = resume and (run / savedmodel.LAST / savedmodel.META).is_file()
+        if not again and run.exists():
+            shutil.rmtree(run)  # killed before its first checkpoint: start it again
+        sub = replace(config, seed=config.seed + k, restarts=1)
+        results.append(train_agent(model_dir, data, run, sub, resume=again, progress=progress))
+    pick = max(range(len(results)), key=lambda i: results[i].evals[-1]["dream_reward"])
+    won = results[pick]
+    for entry in sorted(won.directory.iterdir()):  # each replaced whole, by rename
+        tmp = out / f".{entry.name}.tmp"
+        if tmp.is_dir():
+            shutil.rmtree(tmp)
+        tmp.unlink(missing_ok=True)
+        if entry.is_dir():
+            shutil.copytree(entry, tmp)
+        else:
+            shutil.copy2(entry, tmp)
+        target = out / entry.name
+        if target.is_dir():
+            shutil.rmtree(target)
+        os.replace(tmp, target)
+    runs = [{"seed": config.seed + i, "chosen": i == pick, **r.evals[-1]}
+            for i, r in enumerate(results)]  # fmt: skip
+    savedmodel.write_json_atomic(out / "restarts.json", {"select": "dream_reward", "runs": runs})
+    seconds = sum(r.seconds for r in results)
+    return AgentResult(out, won.episodes, won.timesteps, seconds, won.timing, won.evals)
+
+
 def train_agent(
     model_dir: str | Path,
     data: str | Path,
@@ -552,8 +603,10 @@ def train_agent(
     t_start = time.perf_counter()
     out = Path(out)
     last_dir, best_dir = out / savedmodel.LAST, out / savedmodel.BEST
-    if config.episodes < 1 or config.n_envs < 1 or config.eval_every < 1:
-        raise ConfigError("episodes, n_envs and eval_every must be positive integers")
+    if config.episodes < 1 or config.n_envs < 1 or config.eval_every < 1 or config.restarts < 1:
+        raise ConfigError("episodes, n_envs, eval_every and restarts must be positive integers")
+    if config.restarts > 1:
+        return _train_restarts(model_dir, data, out, config, resume, progress)
     if config.init_command not in INIT_COMMANDS:
         raise ConfigError(
             f"init_command must be one of {INIT_COMMANDS}, got {config.init_command!r}"

@@ -68,6 +68,9 @@ def register(app: typer.Typer) -> None:
             str, typer.Option(help="best/ by the dream's reward or the field's (training piles)")
         ] = "dream",
         seed: Annotated[int, typer.Option(help="seed")] = 0,
+        restarts: Annotated[
+            int, typer.Option(help="PPO runs from seeds seed…; the dream's best is kept")
+        ] = 1,
         device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
         resume: Annotated[bool, typer.Option(help="continue the run in --out from last/")] = False,
     ) -> None:
@@ -79,7 +82,8 @@ def register(app: typer.Typer) -> None:
                              field_fillings=field_fillings, kappa=kappa, seed=seed,
                              device=device, guard=guard, guard_lambda=guard_lambda,
                              guard_threshold=guard_threshold, shared_start=shared_start,
-                             init_command=init_command, select=select)  # fmt: skip
+                             init_command=init_command, select=select,
+                             restarts=restarts)  # fmt: skip
         r = train_agent(model, data, out, config, resume=resume)
         t = r.timing
         last = r.evals[-1] if r.evals else {}

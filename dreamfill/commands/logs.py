@@ -231,13 +231,17 @@ def register(app: typer.Typer) -> None:
         explore: Annotated[
             float, typer.Option(help="share of fillings with operator parameters drawn anew")
         ] = 0.0,
+        dither: Annotated[
+            float,
+            typer.Option(help="probability per 225 ms and command of a random command instead"),
+        ] = 0.0,
     ) -> None:
         """Fillings of one operator on one pile type, cut at the cycles' own phase boundaries
         (validation set §5.1, imitation set §5.3)."""
         from dreamfill.logs.worksite import FillsConfig, simulate_fills
 
         config = FillsConfig(machine=machine, operator=operator, material=material, n=n,
-                             seed=seed, site=site, explore=explore)  # fmt: skip
+                             seed=seed, site=site, explore=explore, dither=dither)  # fmt: skip
         check_out_file(out)
         with _no_empty_dirs_on_failure(out.parent):
             fills = simulate_fills(config, out)

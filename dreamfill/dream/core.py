@@ -5,7 +5,9 @@ and a batch of them run the same code. State is passed in and out as a `Dream` v
 
 A `Dreamer` is the world model's own `worldmodel.rollout.Rollout` (priming, model step,
 sampler: the code `eval-wm` scores at h = T and h = dream) plus what makes it an episode: the
-priming set, the exit and time-limit tests, and freezing. One model step in normalised space:
+priming set, the cycle's ends on x̂ (the exit tilt angle, stuck for lack of progress with
+`cycle.progress_step`'s markers carried in the `Dream` from the primed samples on, the time
+limit), and freezing. One model step in normalised space:
 the model input is (x̂_t, a_n, t/T_s), exactly what `Normalizer.inputs(decode_obs(x̂_t), a, t)`
 builds, since encode(decode(x̂)) = x̂. Dreams that have ended inside an agent step are frozen
 (their state stops changing), so the 15-step inner loop needs no per-dream Python work.
@@ -28,9 +30,10 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from dreamfill.cycle import progress_step
 from dreamfill.dataset import Normalizer
 from dreamfill.errors import CheckpointError, ConfigError, UserError
-from dreamfill.signals import ACTIONS, DT, OBSERVATIONS, T_LOAD_MAX, THETA_TILT_EXIT
+from dreamfill.signals import ACTIONS, DT, OBSERVATIONS, STUCK_TIME, T_LOAD_MAX, THETA_TILT_EXIT
 from dreamfill.worldmodel.checkpoint import load_ensemble
 from dreamfill.worldmodel.model import MASS_INDEX, N_INPUTS, N_TARGETS, Mixture, WorldModel
 from dreamfill.worldmodel.rollout import PRECISIONS, Rollout, mixture_mean
@@ -40,7 +43,11 @@ from .priming import PrimingSet
 
 K_MAX = round(T_LOAD_MAX / DT)
 """Model steps from the first loading sample to the time limit (22.5 s / 15 ms = 1 500)."""
+STUCK_STEPS = math.ceil(STUCK_TIME / DT - 1e-6)
+"""Model steps without progress that end a dream as stuck (the cycle's STUCK_TIME: 134)."""
 THETA_TILT = OBSERVATIONS.index("theta_tilt")
+THETA_LIFT = OBSERVATIONS.index("theta_lift")
+V = OBSERVATIONS.index("v")
 
 
 class DreamError(UserError, ValueError):
@@ -67,6 +74,11 @@ class Dream(NamedTuple):
     one model)."""
     dm: torch.Tensor
     """[N] members' disagreement on m̂ (normalised units), as dx."""
+    marks: torch.Tensor
+    """[N, 4] float32 the cycle's progress markers on x̂ (`cycle.progress_step`): best
+    θ_lift and θ_tilt [deg], travel and the travel at the latest progress [m]."""
+    k_progress: torch.Tensor
+    """[N] int64 the model step of the latest progress (STUCK_STEPS later without: stuck)."""
 
 
 class Noise(NamedTuple):
@@ -178,8 +190,11 @@ class Dreamer(Rollout):
         self.source = source
         self._act_mean = torch.tensor(normalizer.act_mean, device=self.device)
         self._act_std = torch.tensor(normalizer.act_std, device=self.device)
-        self._tilt_std = float(normalizer.obs_std[THETA_TILT])
-        self._tilt_mean = float(normalizer.obs_mean[THETA_TILT])
+        cols = [THETA_LIFT, THETA_TILT, V]  # what the cycle's ends read, decoded
+        std, mean = np.asarray(normalizer.obs_std), np.asarray(normalizer.obs_mean)
+        self._ends_std = torch.tensor(std[cols], dtype=torch.float32, device=self.device)
+        self._ends_mean = torch.tensor(mean[cols], dtype=torch.float32, device=self.device)
+        self._ends_cols = cols
         self._time_step = DT / normalizer.time_scale
         n_fills, hidden, n_m = len(priming), self.hidden_size, len(models)
         # Priming is deterministic (true signals, no sampling): each filling is primed once.
@@ -187,6 +202,8 @@ class Dreamer(Rollout):
         self._cache_h = torch.zeros(n_fills, n_m * hidden, device=self.device)
         self._cache_c = torch.zeros(n_fills, n_m * hidden, device=self.device)
         self._cache_x = torch.zeros(n_fills, MASS_INDEX, device=self.device)
+        self._cache_marks = torch.zeros(n_fills, 4, device=self.device)
+        self._cache_kp = torch.zeros(n_fills, dtype=torch.int64, device=self.device)
         m = models[0].config.n_mixtures
         self._cache_pi = torch.zeros(n_fills, n_m, m, device=self.device)
         self._cache_mu = torch.zeros(n_fills, n_m, m, N_TARGETS, device=self.device)
@@ -217,7 +234,25 @@ class Dreamer(Rollout):
             self._cache_h[index, cols], self._cache_c[index, cols] = h, c
             self._cache_x[index] = x_last
             self._cache_pi[index, j], self._cache_mu[index, j], self._cache_ls[index, j] = mix
+        marks, kp = self._primed_progress(todo)
+        self._cache_marks[index], self._cache_kp[index] = marks.to(self.device), kp.to(self.device)
         self._primed[torch.from_numpy(todo)] = True
+
+    def _primed_progress(self, todo: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """The cycle's progress markers [F, 4] and latest progress step [F] after the true
+        samples each dream is primed on, from the penetration sample on (as the cycle)."""
+        obs = self.priming.inputs[torch.from_numpy(todo)][..., self._ends_cols].cpu()
+        obs = obs * self._ends_std.cpu() + self._ends_mean.cpu()  # [F, P, (lift, tilt, v)]
+        lengths = torch.from_numpy(self.priming.lengths[todo])
+        lift, tilt = obs[:, 0, 0], obs[:, 0, 1]
+        marks = (lift, tilt, torch.zeros_like(lift), torch.zeros_like(lift))
+        kp = torch.zeros(len(todo), dtype=torch.int64)
+        for j in range(1, obs.shape[1]):
+            live = j < lengths
+            moved, *new = progress_step(*marks, obs[:, j, 0], obs[:, j, 1], obs[:, j, 2], DT)
+            marks = tuple(torch.where(live, a, b) for a, b in zip(new, marks, strict=True))
+            kp = torch.where(live & moved, j, kp)
+        return torch.stack(marks, 1), kp
 
     @torch.no_grad()
     def start(
@@ -247,7 +282,8 @@ class Dreamer(Rollout):
         m = m_next.new_empty(n).copy_(m_next)
         k = torch.from_numpy(self.priming.lengths[fills]).to(self.device)
         dx, dm = self._disagreement(Mixture(pi, mu, ls), dim=1)
-        dream = Dream(x, self._cache_h[index], self._cache_c[index], m, k, member, dx, dm)
+        dream = Dream(x, self._cache_h[index], self._cache_c[index], m, k, member, dx, dm,
+                      self._cache_marks[index], self._cache_kp[index])  # fmt: skip
         self.check_finite(dream, fills)
         return dream
 
@@ -266,37 +302,45 @@ class Dreamer(Rollout):
         drawn = super().noise(steps, n, generator)
         return None if drawn is None else Noise(*drawn)
 
-    def _ends(self, x, k, alive, done):
-        """Exit tilt and time-limit tests of the live dreams after a model step."""
-        theta_tilt = x[:, THETA_TILT] * self._tilt_std + self._tilt_mean  # decoded, deg
-        exited = alive & (theta_tilt >= THETA_TILT_EXIT)
-        limited = alive & ~exited & (k >= K_MAX)
-        return done | exited | limited, exited, limited
+    def _ends(self, x, k, alive, done, marks, kp):
+        """The cycle's ends of the live dreams after a model step, on x̂ as the cycle reads a
+        machine's samples: the exit tilt angle (filled), no progress for STUCK_TIME (stuck),
+        the time limit. Returns (done, exited, stuck, limited, marks, kp)."""
+        lift, tilt, v = (x[:, self._ends_cols] * self._ends_std + self._ends_mean).unbind(1)
+        old = marks.unbind(1)
+        moved, *new = progress_step(*old, lift, tilt, v, DT)
+        marks = torch.where(alive[:, None], torch.stack(new, 1), marks)
+        kp = torch.where(alive & moved, k, kp)
+        exited = alive & (tilt >= THETA_TILT_EXIT)
+        stuck = alive & ~exited & (k - kp >= STUCK_STEPS)
+        limited = alive & ~exited & ~stuck & (k >= K_MAX)
+        return done | exited | stuck | limited, exited, stuck, limited, marks, kp
 
-    def _head_and_sample(self, h, x, m, k, done, u, eps):
+    def _head_and_sample(self, h, x, m, k, done, marks, kp, u, eps):
         """MDN head on the new h, sampling at κ, freezing of ended dreams, end tests."""
         x_next, m_next, _ = self.predict(h, x, u, eps)
         alive = ~done
         x = torch.where(alive[:, None], x_next, x)
         m = torch.where(alive, m_next, m)
         k = k + alive
-        done, exited, limited = self._ends(x, k, alive, done)
-        return x, m, k, done, exited, limited
+        return x, m, k, *self._ends(x, k, alive, done, marks, kp)
 
     @torch.no_grad()
     def act(
         self, dream: Dream, action: torch.Tensor, noise: Noise | None, steps: int
-    ) -> tuple[Dream, torch.Tensor, torch.Tensor]:
+    ) -> tuple[Dream, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Hold `action` [N, 3] (signal units, already checked) for `steps` model steps.
 
-        Returns the new dreams and, per dream, whether x̂ reached the exit tilt angle
-        (terminated) or the time limit (truncated) during these steps. Dreams that end are
-        frozen for the rest of the steps.
+        Returns the new dreams and, per dream, whether during these steps x̂ reached the exit
+        tilt angle (filled: terminated), made no progress for STUCK_TIME (stuck: terminated,
+        nothing weighed) or reached the time limit (truncated): the cycle's rules
+        (`dreamfill.cycle`) on x̂. Dreams that end are frozen for the rest of the steps.
         """
         if self.n_members > 1:
             return self._act_ensemble(dream, action, noise, steps)
         n, hidden = action.shape[0], self.hidden_size
         x, h, c, m, k = dream[:5]
+        marks, kp = dream.marks, dream.k_progress
         # The model input [h, x̂, a_n, t/T_s] lives in one buffer: the cell writes h into it.
         inputs = self.buffer(n)
         h = inputs[:, :hidden]
@@ -304,7 +348,7 @@ class Dreamer(Rollout):
         inputs[:, hidden : hidden + MASS_INDEX] = x
         inputs[:, hidden + MASS_INDEX : -1] = (action - self._act_mean) / self._act_std
         done = torch.zeros(n, dtype=torch.bool, device=self.device)
-        exited, limited = done.clone(), done.clone()
+        exited, stuck, limited = done.clone(), done.clone(), done.clone()
         frozen = None
         for s in range(steps):
             u, eps = (noise.u[s], noise.eps[s]) if noise is not None else (None, None)
@@ -314,21 +358,23 @@ class Dreamer(Rollout):
             c = self.lstm_step(inputs, c)
             if frozen is not None:
                 h[frozen], c[frozen] = kept_h, kept_c
-            x, m, k, done, ex, lim = self._head(h, x, m, k, done, u, eps)
+            x, m, k, done, ex, st, lim, marks, kp = self._head(h, x, m, k, done, marks, kp, u, eps)
             inputs[:, hidden : hidden + MASS_INDEX] = x
             exited |= ex
+            stuck |= st
             limited |= lim
-            if bool((ex | lim).any()):  # rare: index the ended dreams, do not mask all
+            if bool((ex | st | lim).any()):  # rare: index the ended dreams, do not mask all
                 frozen = torch.nonzero(done)[:, 0]
-        out = Dream(x, h.clone(), c, m, k, dream.member, dream.dx, dream.dm)
-        return out, exited, limited
+        out = Dream(x, h.clone(), c, m, k, dream.member, dream.dx, dream.dm, marks, kp)
+        return out, exited, stuck, limited
 
     def _act_ensemble(
         self, dream: Dream, action: torch.Tensor, noise: Noise | None, steps: int
-    ) -> tuple[Dream, torch.Tensor, torch.Tensor]:
+    ) -> tuple[Dream, torch.Tensor, torch.Tensor, torch.Tensor]:
         """`act` for K members: each steps its own LSTM on the followed member's x̂."""
         n, hidden = action.shape[0], self.hidden_size
         x, m, k, member = dream.x, dream.m, dream.k, dream.member
+        marks, kp = dream.marks, dream.k_progress
         rows = torch.arange(n, device=self.device)
         a_n = (action - self._act_mean) / self._act_std
         bufs, cs = [], []
@@ -340,7 +386,7 @@ class Dreamer(Rollout):
             bufs.append(buf)
             cs.append(dream.c[:, j * hidden : (j + 1) * hidden])
         done = torch.zeros(n, dtype=torch.bool, device=self.device)
-        exited, limited = done.clone(), done.clone()
+        exited, stuck, limited = done.clone(), done.clone(), done.clone()
         dx = torch.zeros(n, device=self.device)
         dm = torch.zeros(n, device=self.device)
         for s in range(steps):
@@ -364,13 +410,15 @@ class Dreamer(Rollout):
             x = torch.where(alive[:, None], torch.stack(xs)[member, rows], x)
             m = torch.where(alive, torch.stack(ms)[member, rows], m)
             k = k + alive
-            done, ex, lim = self._ends(x, k, alive, done)
+            done, ex, st, lim, marks, kp = self._ends(x, k, alive, done, marks, kp)
             for buf in bufs:
                 buf[:, hidden : hidden + MASS_INDEX] = x
             exited |= ex
+            stuck |= st
             limited |= lim
         h = torch.cat([buf[:, :hidden] for buf in bufs], 1)
-        return Dream(x, h, torch.cat(cs, 1), m, k, member, dx, dm), exited, limited
+        out = Dream(x, h, torch.cat(cs, 1), m, k, member, dx, dm, marks, kp)
+        return out, exited, stuck, limited
 
     def check_finite(self, dream: Dream, fills: np.ndarray) -> None:
         """Raise DreamError if any dream holds NaN or inf (never hand garbage to the agent)."""

@@ -3,8 +3,10 @@
 reset primes the world model with the first 10 % of a recorded filling; step holds the agent's
 command for 15 model steps (225 ms), sampling every next x̂ from the MDN at temperature κ.
 The episode terminates when the decoded θ_tilt reaches the exit angle, with the sparse reward
-min(m̂ / w1, 1) of Eq. (14), m̂ the model's final-mass prediction at that model step; it is
-truncated, without reward, at 22.5 s of loading.
+min(m̂ / w1, 1) of Eq. (14), m̂ the model's final-mass prediction at that model step. It
+terminates with reward 0 when x̂ shows no progress for 2 s (stuck, `info["stuck"]`: the
+cycle's own rule, `dreamfill.cycle`, on the dream's samples, as a machine judges it on its
+sensors), and it is truncated, without reward, at 22.5 s of loading.
 
 Ensembles (a `train-wm --ensemble K` directory or a list of world models): each episode
 follows one member, drawn at reset, and `info` reports at every step the members'
@@ -277,12 +279,13 @@ class DreamEnv(gym.Env):
             raise DreamError("step() called before reset()")
         a = torch.from_numpy(check_actions(action, 1)).to(self.dreamer.device)
         noise = self.dreamer.noise(ACTION_REPEAT, 1, self._generator)
-        self._dream, exited, limited = self.dreamer.act(self._dream, a, noise, ACTION_REPEAT)
+        self._dream, exited, stuck, limited = self.dreamer.act(self._dream, a, noise, ACTION_REPEAT)
         self.dreamer.check_finite(self._dream, np.array([self._fill]))
-        terminated, truncated = bool(exited[0]), bool(limited[0])
+        terminated, truncated = bool(exited[0] | stuck[0]), bool(limited[0])
         if truncated and self.time_limit == "fail":
             terminated, truncated = True, False
         info = self._info()
+        info["stuck"] = bool(stuck[0])
         r = float(reward(np.array([info["predicted_mass"]]), self.w1)[0]) if exited[0] else 0.0
         u = max(info["disagreement_x"], info["disagreement_m"])
         rs, ts, tr, halted = self.guard.apply(

@@ -276,14 +276,14 @@ def run_dream(
     actions = torch.from_numpy(programs).to(dreamer.device)
     for s in range(PROGRAM_STEPS):
         a = actions[torch.from_numpy(prog).to(dreamer.device), s]
-        dream, exited, limited = dreamer.act(
+        dream, exited, stuck, limited = dreamer.act(
             dream, a, dreamer.noise(ACTION_REPEAT, n, gen), ACTION_REPEAT
         )
         live = ~ended
         u[live] = np.maximum(
             u[live], np.maximum(dream.dx.cpu().numpy(), dream.dm.cpu().numpy())[live]
         )
-        ex, lim = exited.cpu().numpy(), limited.cpu().numpy()
+        ex, lim = exited.cpu().numpy(), (stuck | limited).cpu().numpy()
         now = live & (ex | lim)
         filled[now] = ex[now]
         mass[now] = dreamer.mass_kg(dream)[now]
@@ -319,7 +319,7 @@ def dream_response(
     cols = [OBSERVATIONS.index(s) for s in RESPONSE_SIGNALS]
     before = normalizer.decode_obs(dream.x).cpu().numpy()[:, cols]
     a = torch.from_numpy(np.repeat(cmds, n_s, axis=0)).to(dreamer.device)
-    dream, _, _ = dreamer.act(dream, a, dreamer.noise(RESPONSE_STEPS, n, gen), RESPONSE_STEPS)
+    dream, *_ = dreamer.act(dream, a, dreamer.noise(RESPONSE_STEPS, n, gen), RESPONSE_STEPS)
     after = normalizer.decode_obs(dream.x).cpu().numpy()[:, cols]
     return (after - before).reshape(len(cmds), n_s, len(cols))
 

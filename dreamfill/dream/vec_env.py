@@ -152,16 +152,19 @@ class BatchedDreamEnv(VecEnv):
         a = torch.from_numpy(check_actions(self._actions, n)).to(dreamer.device)
         self._actions = None
         noise = dreamer.noise(ACTION_REPEAT, n, self._generator)
-        dream, exited_t, limited_t = dreamer.act(self._dream, a, noise, ACTION_REPEAT)
+        dream, exited_t, stuck_t, limited_t = dreamer.act(self._dream, a, noise, ACTION_REPEAT)
         dreamer.check_finite(dream, self._fills)
         exited, limited = exited_t.cpu().numpy(), limited_t.cpu().numpy()
+        stuck = stuck_t.cpu().numpy()
         infos = self._infos(dream, np.arange(n))
+        for info, s in zip(infos, stuck, strict=True):
+            info["stuck"] = bool(s)
         mass = np.array([info["predicted_mass"] for info in infos])
         rewards = np.where(exited, reward(mass, self.w1), 0.0).astype(np.float32)
         if self.time_limit == "fail":
-            terminated, truncated = exited | limited, np.zeros(n, dtype=bool)
+            terminated, truncated = exited | stuck | limited, np.zeros(n, dtype=bool)
         else:
-            terminated, truncated = exited, limited
+            terminated, truncated = exited | stuck, limited
         u = np.maximum(dream.dx.cpu().numpy(), dream.dm.cpu().numpy())
         rewards, terminated, truncated, halted = self.guard.apply(rewards, terminated, truncated, u)
         for info, h in zip(infos, halted, strict=True):

@@ -96,11 +96,11 @@ def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int) -> dict:
         in_entry = k < n_entry
         if in_entry.any():
             command[in_entry] = entry.commands[k[in_entry]]
-        dream, exited, limited = dreamer.act(
+        dream, exited, stuck, limited = dreamer.act(
             dream, torch.from_numpy(command).to(dreamer.device), dreamer.noise(1, n, gen), 1
         )
         filled |= exited.cpu().numpy() & ~done
-        done |= (exited | limited).cpu().numpy()
+        done |= (exited | stuck | limited).cpu().numpy()
         k += 1
         if done.all():
             break

@@ -1,13 +1,15 @@
 """`dreamfill pipeline`: every stage in order, from the worksite recordings to the report.
 
 Stages (each a `stages.Stage`, skipped when its stamp matches; see `stages`):
-worksite → label → validation → imitation → world_model → eval_wm → wm_controller → baseline →
+worksite → label → validation → imitation → explore (when the preset has exploring operators)
+→ world_model → eval_wm → wm_controller → baseline →
 baseline_rl → field_test_<material> … → dream_test_<material> … → report.
 
 The run directory's layout (the contract other tools rely on)::
 
     DIR/worksite/                       logs, pile records, truth
     DIR/data/{fills,validation,imitation}.parquet
+    DIR/data/explore-<material>.parquet the exploring operators' fillings (preset.explore)
     DIR/models/{world_model,wm_controller,baseline,baseline_rl}/
     DIR/eval_wm/metrics.json
     DIR/field_test/<material>/          results.json, fillings.csv, fig14.png, fig15.png
@@ -70,13 +72,14 @@ def world_model_configs(preset: PipelinePreset):
     return model_cfg, train_cfg
 
 
-def _world_model(preset: PipelinePreset, data: Path, out: Path, resume: bool) -> None:
+def _world_model(preset: PipelinePreset, data: list[Path], out: Path, resume: bool) -> None:
     from dreamfill.logs.fills import read_fills
     from dreamfill.worldmodel.presets import preset_toml
-    from dreamfill.worldmodel.train import train
+    from dreamfill.worldmodel.train import combine_fills, train
 
     model_cfg, train_cfg = world_model_configs(preset)
-    train(read_fills(data), model_cfg, train_cfg, out, resume=resume, source=str(data),
+    fills = combine_fills([read_fills(p) for p in data])
+    train(fills, model_cfg, train_cfg, out, resume=resume, source=" + ".join(map(str, data)),
           extra={"preset": str(preset.world_model)})  # fmt: skip
     (out / "preset.toml").write_text(preset_toml(model_cfg, train_cfg))
 
@@ -141,6 +144,7 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
     ws, data, models = out / "worksite", out / "data", out / "models"
     fills, val = data / "fills.parquet", data / "validation.parquet"
     imi = data / "imitation.parquet"
+    explore = [data / f"explore-{c.material}.parquet" for c in preset.explore]
     wm, agent, il, il_rl = (models / n for n in ("world_model", "wm_controller", "baseline",
                                                   "baseline_rl"))  # fmt: skip
     side = lambda p: p.with_suffix(".json")  # noqa: E731
@@ -158,9 +162,13 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
               lambda _: simulate_fills(preset.validation, val)),
         Stage("imitation", on_field(preset.imitation), [], [imi, side(imi)],
               lambda _: simulate_fills(preset.imitation, imi)),
+        *([Stage("explore", on_field(preset.explore), [], [*explore, *map(side, explore)],
+                 lambda _: [simulate_fills(c, p)
+                            for c, p in zip(preset.explore, explore, strict=True)])]
+          if explore else []),
         Stage("world_model", {"preset": preset.world_model, "model": model_cfg,
-                              "train": train_cfg}, [fills], [wm],
-              lambda resume: _world_model(preset, fills, wm, resume),
+                              "train": train_cfg}, [fills, *explore], [wm],
+              lambda resume: _world_model(preset, [fills, *explore], wm, resume),
               checkpoint=wm / "last" / "meta.json"),
         Stage("eval_wm", EvalConfig(), [wm, val], [out / "eval_wm"],
               lambda _: _eval_wm(wm, val, out / "eval_wm")),

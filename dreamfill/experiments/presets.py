@@ -19,7 +19,7 @@ from dreamfill.agents.finetune import FinetuneConfig
 from dreamfill.agents.wm import AGENT_PRESETS, AgentConfig
 from dreamfill.errors import ConfigError
 from dreamfill.logs.worksite import PRESETS as WORKSITE_PRESETS
-from dreamfill.logs.worksite import FillsConfig, WorksiteConfig
+from dreamfill.logs.worksite import FillsConfig, WorksiteConfig, explore_sets
 
 TEST_MATERIAL = "gravel-0-64"
 """The paper's test pile (§5.4): the field test, the fine-tune and Fig. 14–15 use it."""
@@ -33,8 +33,12 @@ class PipelinePreset:
     """Preset name (written into results.json)."""
     worksite: tuple[WorksiteConfig, ...]
     """Recording sessions (`dreamfill simulate worksite`), one after another."""
+    explore: tuple[FillsConfig, ...] = ()
+    """Exploring operators' fills sets (`logs.worksite.explore_sets`) the world model learns
+    from beside the worksite's fillings, as `train-wm --data` repeated; the dream still primes
+    on the worksite's fillings only."""
     world_model: str = "quick"
-    """World-model preset (`quick`, `paper`, `dreamfill`) or a TOML preset file (train-wm)."""
+    """World-model preset (`quick`, `paper`, `dreamfill`, `dream`) or a TOML preset file."""
     world_model_epochs: int | None = None
     """Override of the preset's max_epochs (None: the preset's)."""
     agent: AgentConfig = field(default_factory=AgentConfig)
@@ -75,7 +79,9 @@ TINY = PipelinePreset(
     name="tiny",
     worksite=(WorksiteConfig(site="1", machine="L576", hours=0.15, seed=1,
                              visit_fillings=(3, 4)),),  # fmt: skip
-    world_model="quick",
+    explore=(FillsConfig(machine="L576", operator="op-b", material="gravel-16-32", n=2, faces=2,
+                         site="explore", explore=1.0, dither=0.3),),  # fmt: skip
+    world_model="dream",
     world_model_epochs=1,
     agent=AgentConfig(episodes=16, n_envs=4, n_steps=32, eval_every=16, eval_dreams=4,
                       field_fillings=1),  # fmt: skip
@@ -95,12 +101,14 @@ TINY = PipelinePreset(
 QUICK = PipelinePreset(
     name="quick",
     worksite=WORKSITE_PRESETS["quick"],
-    # The recipe: a world-model preset name or TOML file, and PPO's settings.
-    world_model="quick",
+    # The recipe: the world model's data and preset, and PPO's settings.
+    explore=explore_sets(),
+    world_model="dream",
     agent=AGENT_PRESETS["quick"],
 )
-"""`make demo`: ~1 000 recorded fillings, the 64-unit world model, PPO (Table 1) for 3 000
-dream episodes from the imitated start, 10 trials on three materials."""
+"""`make demo`: ~1 000 recorded fillings and 600 of exploring operators with dithered
+commands, the 64-unit residual world model (`dream`), PPO (Table 1) for 3 000 dream episodes
+from the imitated start, 10 trials on three materials."""
 
 PAPER = PipelinePreset(
     name="paper",

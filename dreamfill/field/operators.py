@@ -99,6 +99,12 @@ class OperatorParams:
     throttle_ease: float = 0.4
     """Share of the throttle the operator takes back as the wheels stop while lifting: the
     engine then gives the pumps the power the converter would burn at stall."""
+    dither: float = 0.0
+    """Probability, per agent step (225 ms) and per command, that the operator's command is
+    replaced by a uniform random one held for that step: excitation as in system
+    identification, so that the commands in a recording vary independently of each other and
+    of the pile, and a world model can tell what each one does (0: the operator as he drives;
+    drawn from a stream of its own, so 0 leaves every other draw as it was)."""
     site: str = "site-1"
     """Worksite the operator works at (for worksite logs)."""
 
@@ -184,6 +190,11 @@ def _seeds(seeds: Sequence[np.random.SeedSequence]) -> list[np.random.Generator]
     return [np.random.default_rng(s) for s in seeds]
 
 
+def _substream(seed: np.random.SeedSequence, key: int) -> np.random.SeedSequence:
+    """A stream independent of `seed`'s own draws (and of its spawned children)."""
+    return np.random.SeedSequence(seed.entropy, spawn_key=(*seed.spawn_key, key))
+
+
 class OperatorBatch:
     """N scripted operators as arrays (the batched form)."""
 
@@ -213,8 +224,14 @@ class OperatorBatch:
         self.fill_target = arr["fill_target"] / bias
         for k in ("lift_gain", "v_ref", "tilt_base", "pump_period", "pump_amp", "early_tilt",
                   "finish_time", "noise", "dig_tilt_max", "lift_ramp", "burst_slow",
-                  "throttle_ease"):  # fmt: skip
+                  "throttle_ease", "dither"):  # fmt: skip
             setattr(self, k, arr[k].astype(np.float64))
+        self._dither_rngs = (
+            [np.random.default_rng(_substream(s, 0xD17)) for s in seeds]
+            if (self.dither > 0).any() else []
+        )  # fmt: skip
+        self._dither_on = np.zeros((self.n, 3), dtype=bool)
+        self._dither_u = np.zeros((self.n, 3))
         self.delay_steps = np.rint(arr["delay"] / DT).astype(int)
         self._rngs = rngs
         self._hist = np.zeros((self.n, int(self.delay_steps.max()) + 1, len(OBSERVATIONS) + 1))
@@ -298,6 +315,12 @@ class OperatorBatch:
         ou = a * self._ou + np.sqrt(1 - a * a) * z
         self._ou = np.where(active[:, None], ou, self._ou)
         cmd = cmd + self.noise[:, None] * self._ou * np.array([1.0, 1.0, 0.5])
+        if self._dither_rngs:
+            for i in np.flatnonzero(active & (k % ACTION_REPEAT == 0) & (self.dither > 0)):
+                rng = self._dither_rngs[i]
+                self._dither_on[i] = rng.random(3) < self.dither[i]
+                self._dither_u[i] = rng.uniform(ACT_LOW, ACT_HIGH)
+            cmd = np.where(self._dither_on, self._dither_u, cmd)
         self._k = np.where(active, k + 1, k)
         return np.clip(cmd, ACT_LOW, ACT_HIGH).astype(np.float32)
 

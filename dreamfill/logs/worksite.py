@@ -424,6 +424,10 @@ class FillsConfig:
     per filling from EXPLORE_RANGES (quick and light, slow and heavy, stuck), as a fleet of
     operators varies, so a world model sees what other commands cost (0: the operator as
     catalogued)."""
+    dither: float = 0.0
+    """Probability per agent step and per command that the operator's command is replaced by a
+    random one held for that step (`OperatorParams.dither`: commands that vary independently,
+    so a world model learns what each does, not what usually goes with it; 0: off)."""
 
 
 EXPLORE_RANGES: dict[str, tuple[float, float]] = {
@@ -454,6 +458,24 @@ fillings (site 1's materials and operators, on the L576; one `simulate fills --e
 each): the world model's data for the `dream` preset (`dreamfill.worldmodel.presets`)."""
 
 
+EXPLORE_DITHER = 0.3
+"""`FillsConfig.dither` of the exploring fills sets (`explore_sets`): in about a third of the
+225 ms steps each command is random. Measured (field 2.1, quick data, residual quick model,
+`eval-wm --counterfactual`): with it the dream says "filled" where the field does not in
+10.8 % of 800 program runs, without it 23.1 %; mass Spearman 0.62 against 0.56, reward
+Spearman 0.85 against 0.59 (README, "A dream an agent can trust")."""
+
+
+def explore_sets(n: int = 100, seed: int = 100) -> tuple[FillsConfig, ...]:
+    """The exploring fills sets of EXPLORE_PLAN: n fillings each on the L576, every filling's
+    operator parameters drawn anew (`explore = 1`) and its commands dithered (EXPLORE_DITHER)."""
+    return tuple(
+        FillsConfig(machine="L576", operator=op, material=material, n=n, seed=seed,
+                    site="explore", explore=1.0, dither=EXPLORE_DITHER)  # fmt: skip
+        for material, op in EXPLORE_PLAN
+    )
+
+
 def explore_overrides(rng: np.random.Generator) -> dict[str, float]:
     """One exploring filling's operator parameters, drawn uniformly from EXPLORE_RANGES."""
     return {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in EXPLORE_RANGES.items()}
@@ -469,6 +491,13 @@ def simulate_fills(config: FillsConfig, out: str | Path, progress: bool = True) 
         raise ConfigError(f"--n {config.n}: expected at least one filling")
     if not 0.0 <= config.explore <= 1.0:
         raise ConfigError(f"--explore {config.explore}: expected a share in [0, 1]")
+    if not 0.0 <= config.dither <= 1.0:
+        raise ConfigError(f"--dither {config.dither}: expected a probability in [0, 1]")
+    if config.dither > 0 and config.operator not in OPERATORS:
+        raise ConfigError(
+            f"--dither {config.dither}: dithers a scripted operator's commands; "
+            f"{config.operator!r} has none to dither (expected one of {list(OPERATORS)})"
+        )
     out = Path(out)
     if out.with_suffix(".json") == out:
         raise UserError(
@@ -492,6 +521,8 @@ def simulate_fills(config: FillsConfig, out: str | Path, progress: bool = True) 
         for s in cycle_ss.spawn(faces_n):
             explores = config.explore > 0 and explore_rng.random() < config.explore
             overrides = explore_overrides(explore_rng) if explores else {}
+            if config.dither > 0:
+                overrides["dither"] = config.dither
             ctrls.append(make_controller(config.operator, seed=_int_seed(s), **overrides))
         recs, piles = simulate_cycles(MACHINES[config.machine], piles, ctrls, seed=cycle_ss)
         recs = recs[: config.n - j * faces_n]

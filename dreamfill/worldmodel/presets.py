@@ -16,16 +16,17 @@ from dreamfill.worldmodel.train import TrainConfig
 
 MODEL_PRESETS: dict[str, ModelConfig] = {
     # §5.2: one LSTM layer of 512 units, M = 3 — 1 096 237 trainable parameters.
-    # Absolute targets, as the paper. `[model] residual = true` in a TOML preset predicts
-    # increments instead: better one-step NLL and free-running angles on the quick data, but
-    # worse mass MAPE and wheel speed, so not the default (see ModelConfig.residual).
+    # Absolute targets, as the paper. `[model] residual = true` (the `dream` preset) predicts
+    # increments instead: on the worksite's fillings alone (field v1) it gave better one-step
+    # NLL and free-running angles but worse mass MAPE and wheel speed; with dithered exploring
+    # operators' data it is what the dream needs (the `dream` preset below).
     "paper": ModelConfig(hidden_size=512, n_mixtures=3),
     # Small enough to train in minutes on 2 CPU cores.
     "quick": ModelConfig(hidden_size=64, n_mixtures=3),
     # The paper's architecture; what differs is in TRAIN_PRESETS["dreamfill"].
     "dreamfill": ModelConfig(hidden_size=512, n_mixtures=3),
-    # quick's size; what differs is in TRAIN_PRESETS["dream"].
-    "dream": ModelConfig(hidden_size=64, n_mixtures=3),
+    # quick's size, predicting increments; the rest is in TRAIN_PRESETS["dream"].
+    "dream": ModelConfig(hidden_size=64, n_mixtures=3, residual=True),
 }
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(batch_size=64, lr=1e-3, max_epochs=100, patience=10),
@@ -45,14 +46,18 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # 1.23 / 1.37, mass MAPE 6.3 %, but h = 1 3–4× worse, counterfactual mass Spearman −0.27
     # and disagreement 41 %). No candidate met the issue's counterfactual targets.
     "dreamfill": TrainConfig(batch_size=64, lr=1e-3, max_epochs=100, patience=10, filter=False),
-    # The quick model for a dream an agent can trust (issue 10's end-to-end check), trained on
-    # the worksite's fillings plus exploring operators' (`logs.worksite.EXPLORE_PLAN`: the
-    # quick fillings' shortest is 6.2 s, so no dream knew what a quick curl-back weighs) and on
-    # all of them (filter off: the light ones are what a bad command costs), with the dream's
-    # mass loss (the mass head also trained on the dream's own free-run states, where a dream
-    # reads m̂). Measured figures: the README's "A dream an agent can trust".
+    # The quick model for a dream an agent can trust (issue 10's end-to-end check): quick's
+    # size predicting increments (residual), trained on all fillings (filter off: the light
+    # and stuck ones are what a bad command costs) of the worksite plus exploring operators
+    # with dithered commands (`logs.worksite.explore_sets`, what `pipeline --preset quick`
+    # trains it on). Measured on field 2.1, quick data (eval-wm --counterfactual on the
+    # validation pile, 200 programs x 4 states), against the absolute quick model on the same
+    # data: mass Spearman 0.62 against -0.08, filled/stuck disagreement 10.8 % against 31 %,
+    # h = dream mass MAPE 10.1 % against 101 %. Each part is needed: residual on the worksite's
+    # fillings alone 0.28 / 7.4 % / 13.8 %, with exploring operators undithered 0.56 / 23.1 % /
+    # 17.8 %. (The former `dream` preset, absolute with a dream-mass loss, is superseded.)
     "dream": TrainConfig(batch_size=16, lr=3e-3, max_epochs=40, patience=6, mass_weight=100.0,
-                         filter=False, dream_mass=1.0),  # fmt: skip
+                         filter=False),  # fmt: skip
 }
 
 
