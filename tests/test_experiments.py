@@ -199,3 +199,13 @@ def test_a_new_field_version_makes_the_field_stages_stale(tmp_path, monkeypatch)
     on_field = {"worksite", "validation", "imitation", "explore", "wm_controller",
                 "baseline_rl"}
     assert on_field | {f"field_test_{m}" for m in TINY.materials} == changed
+
+
+def test_explore_sets_of_one_material_are_refused():
+    import dataclasses
+
+    from dreamfill.errors import ConfigError
+
+    bad = dataclasses.replace(TINY, explore=TINY.explore * 2)
+    with pytest.raises(ConfigError, match="explore has two sets"):
+        bad.check()

@@ -1,9 +1,9 @@
 """`dreamfill pipeline`: every stage in order, from the worksite recordings to the report.
 
 Stages (each a `stages.Stage`, skipped when its stamp matches; see `stages`):
-worksite → label → validation → imitation → explore (when the preset has exploring operators)
-→ world_model → eval_wm → wm_controller → baseline →
-baseline_rl → field_test_<material> … → dream_test_<material> … → report.
+worksite → label → validation → imitation → explore (when the preset has exploring operators) →
+world_model → eval_wm → wm_controller → baseline → baseline_rl → field_test_<material> … →
+dream_test_<material> … → report.
 
 The run directory's layout (the contract other tools rely on)::
 

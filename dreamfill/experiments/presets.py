@@ -4,10 +4,11 @@
 the paper's scale (§5.1: ~20 000 fillings, the 512-unit world model, 30 000 PPO episodes);
 `tiny` is the test-only run (a handful of fillings, one epoch, a few hundred PPO steps).
 
-Where the recipe is set: `QUICK.world_model` (a world-model preset name of
+Where the recipe is set: `QUICK.explore` (the exploring operators' fills sets the world model
+also learns from), `QUICK.world_model` (a world-model preset name of
 `dreamfill.worldmodel.presets` or a TOML preset file) and `QUICK.agent` (the `AgentConfig` of
-PPO in the dream). Change those two fields to change what `dreamfill pipeline --preset quick`
-and `make demo` train.
+PPO in the dream). Change those fields to change what `dreamfill pipeline --preset quick` and
+`make demo` train.
 """
 
 from __future__ import annotations
@@ -73,6 +74,12 @@ class PipelinePreset:
             raise ConfigError(f"preset {self.name}: expected at least one field-test material")
         if self.trials < 1 or self.dreams < 1:
             raise ConfigError(f"preset {self.name}: trials and dreams must be positive")
+        materials = [c.material for c in self.explore]
+        if len(set(materials)) != len(materials):
+            raise ConfigError(
+                f"preset {self.name}: explore has two sets of one material ({materials}); "
+                "each is written to data/explore-<material>.parquet"
+            )
 
 
 TINY = PipelinePreset(
@@ -108,7 +115,8 @@ QUICK = PipelinePreset(
 )
 """`make demo`: ~1 000 recorded fillings and 600 of exploring operators with dithered
 commands, the 64-unit residual world model (`dream`), PPO (Table 1) for 3 000 dream episodes
-from the imitated start, 10 trials on three materials."""
+from the operators' median command, three seeds and the dream's best, 10 trials on three
+materials."""
 
 PAPER = PipelinePreset(
     name="paper",
