@@ -6,8 +6,8 @@ sampling noise — through the same rules as on the machine: its carry reads the
 first (as the runtime's entry program lets it read them; a controller's own state sees the
 commands it would have sent, the dream the recorded ones), then the runtime's loading rules
 apply — the rest of its entry program, then its command held for `hold` ticks — until x̂
-reaches the exit tilt angle (filled) or the 22.5 s limit (truncated). The dream has no
-"stuck": a dream that never exits is truncated.
+reaches the exit tilt angle (filled), makes no progress for 2 s (stuck, the cycle's rule on
+x̂) or reaches the 22.5 s limit (truncated).
 `compare` puts dream and field side by side: the rank correlation (Spearman) of the
 controllers' mean mass, loading time and reward in the two.
 """
