@@ -253,6 +253,14 @@ def test_no_progress_for_2_s_ends_the_dream_as_the_cycle_does(norm, rise):
                 break
         assert dones.all() and all(i["stuck"] for i in infos) and (r == 0).all()
         times += [i["loading_time"] for i in infos]
+    single = DreamEnv(model, data, 0.0, normalizer=norm, seed=0, prime_ticks=30)
+    single.reset()
+    for _ in range(40):
+        _, r1, terminated, truncated, info = single.step(np.array([0.5, 0.5, 0.5]))
+        if terminated or truncated:
+            break
+    assert (terminated, truncated, r1, info["stuck"]) == (True, False, 0.0, True)
+    times.append(info["loading_time"])
     one = data.filter(pl.col("fill_id") == data["fill_id"][0]).head(30)
     obs = one.select(OBSERVATIONS).to_numpy()
     obs = np.concatenate([obs, np.repeat(obs[-1:], 400, 0)])  # what the still dream shows
@@ -263,7 +271,7 @@ def test_no_progress_for_2_s_ends_the_dream_as_the_cycle_does(norm, rise):
         if ev.stuck[0]:
             break
     assert k == rise + 134  # the latest progress, then STUCK_TIME (134 samples of 15 ms)
-    assert times == pytest.approx([k * DT] * 4)
+    assert times == pytest.approx([k * DT] * 5)
 
 
 # --- the batched dream -------------------------------------------------------------------
