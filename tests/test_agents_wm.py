@@ -1,6 +1,7 @@
 """wm_controller: PPO in the dream end to end, reload, the same start in dream and field."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import polars as pl
@@ -300,3 +301,7 @@ def test_restarts_keep_the_run_the_dream_rates_best(data):
     assert again.evals[-1]["dream_reward"] == won["dream_reward"]  # resumed runs were done
     with pytest.raises(CheckpointError, match="not empty"):
         train_agent(root / "wm", path, out, config, progress=False)
+    with pytest.raises(ConfigError, match="same --restarts"):  # not the winner alone
+        train_agent(root / "wm", path, out, replace(config, restarts=1), resume=True,
+                    progress=False)  # fmt: skip
+    assert not list(out.glob(".*tmp*")) and not list(out.glob(".*.old"))  # no leftovers

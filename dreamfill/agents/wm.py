@@ -59,7 +59,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, replace
@@ -564,19 +563,13 @@ def _train_restarts(
         results.append(train_agent(model_dir, data, run, sub, resume=again, progress=progress))
     pick = max(range(len(results)), key=lambda i: results[i].evals[-1]["dream_reward"])
     won = results[pick]
-    for entry in sorted(won.directory.iterdir()):  # each replaced whole, by rename
-        tmp = out / f".{entry.name}.tmp"
-        if tmp.is_dir():
-            shutil.rmtree(tmp)
-        tmp.unlink(missing_ok=True)
+    for entry in sorted(won.directory.iterdir()):  # each replaced whole, atomically
         if entry.is_dir():
-            shutil.copytree(entry, tmp)
+            with savedmodel.atomic_directory(out / entry.name, overwrite=True) as tmp:
+                shutil.copytree(entry, tmp, dirs_exist_ok=True)
         else:
-            shutil.copy2(entry, tmp)
-        target = out / entry.name
-        if target.is_dir():
-            shutil.rmtree(target)
-        os.replace(tmp, target)
+            with savedmodel.atomic_file(out / entry.name) as tmp:
+                shutil.copy2(entry, tmp)
     runs = [{"seed": config.seed + i, "chosen": i == pick, **r.evals[-1]}
             for i, r in enumerate(results)]  # fmt: skip
     savedmodel.write_json_atomic(out / "restarts.json", {"select": "dream_reward", "runs": runs})
@@ -607,6 +600,11 @@ def train_agent(
         raise ConfigError("episodes, n_envs, eval_every and restarts must be positive integers")
     if config.restarts > 1:
         return _train_restarts(model_dir, data, out, config, resume, progress)
+    if resume and (out / RESTARTS).is_dir():
+        raise ConfigError(
+            f"{out}: holds the runs of {len(list((out / RESTARTS).iterdir()))} PPO restarts "
+            f"({out / RESTARTS}); resume it with the same --restarts N it was started with"
+        )
     if config.init_command not in INIT_COMMANDS:
         raise ConfigError(
             f"init_command must be one of {INIT_COMMANDS}, got {config.init_command!r}"
