@@ -156,6 +156,29 @@ def test_missing_model_directory_and_world_model_are_user_errors(tmp_path):
         dream_test(DreamTestConfig(), tmp_path, [], tmp_path / "o")
 
 
+def test_dream_test_takes_each_dream_where_it_ends(tiny):
+    """A dream's mass and time are those of the step it ended at, not of the batch's last: in
+    a batch each dream reports what it reports alone (κ = 0, a deterministic controller)."""
+    import numpy as np
+
+    from dreamfill.dream.core import Dreamer, load_world
+    from dreamfill.dream.priming import build_priming_set
+    from dreamfill.experiments.dreamtest import run_in_dream
+    from dreamfill.experiments.fieldtest import load_controllers
+
+    out, _ = tiny
+    ctrl = load_controllers(("baseline",), out / "models", "op-a", 0)["baseline"]
+    worlds, norm, name = load_world(out / "models" / "world_model", device="cpu")
+    priming = build_priming_set(out / "data" / "validation.parquet", norm, material="gravel-0-64")
+    dreamer = Dreamer(worlds, norm, priming, 0.0, name)
+    fills = np.arange(min(len(priming), 4))
+    together = run_in_dream(ctrl, dreamer, fills, 0)
+    alone = [run_in_dream(ctrl, dreamer, fills[i : i + 1], 0) for i in range(len(fills))]
+    assert len(set(together["time"] - priming.lengths[fills] * 0.015)) > 1  # they end apart
+    for key in ("time", "mass", "filled"):
+        np.testing.assert_allclose(together[key], [a[key][0] for a in alone], rtol=1e-4)
+
+
 def test_presets_are_one_definition():
     assert set(PIPELINE_PRESETS) == {"tiny", "quick", "paper"}
     from dreamfill.logs.worksite import explore_sets

@@ -86,6 +86,9 @@ def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int) -> dict:
     held = np.zeros((n, 3), dtype=np.float32)
     done = np.zeros(n, dtype=bool)
     filled = np.zeros(n, dtype=bool)
+    # A dream's figures are taken when it ends: the others go on stepping (and so would it).
+    mass = np.zeros(n)
+    steps = np.zeros(n, dtype=np.int64)
     for _ in range(K_MAX):
         obs = norm.decode_obs(dream.x).cpu().numpy().astype(np.float32)
         carry, action = controller.act(carry, obs)
@@ -99,16 +102,15 @@ def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int) -> dict:
         dream, exited, stuck, limited = dreamer.act(
             dream, torch.from_numpy(command).to(dreamer.device), dreamer.noise(1, n, gen), 1
         )
-        filled |= exited.cpu().numpy() & ~done
-        done |= (exited | stuck | limited).cpu().numpy()
+        ended = (exited | stuck | limited).cpu().numpy() & ~done
+        filled |= exited.cpu().numpy() & ended
+        mass[ended] = dreamer.mass_kg(dream)[ended]
+        steps[ended] = dream.k.cpu().numpy()[ended]
+        done |= ended
         k += 1
         if done.all():
             break
-    return {
-        "mass": dreamer.mass_kg(dream),
-        "time": dream.k.cpu().numpy().astype(np.float64) * DT,
-        "filled": filled,
-    }
+    return {"mass": mass, "time": steps.astype(np.float64) * DT, "filled": filled}
 
 
 def summarize(run: dict, w1: float = TABLE1.w1) -> dict:
