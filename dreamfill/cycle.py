@@ -20,15 +20,13 @@ the boom has risen (theta_lift above its best since penetration by PROGRESS_ANGL
 bucket has tilted back (theta_tilt likewise), or the machine has driven PROGRESS_TRAVEL
 further into the pile, the travel being the wheel speed integrated over the samples where it
 is above V_STILL (a dead band, so that sensor noise on a standing machine adds no travel).
-STUCK_TIME without progress is stuck. The field judges the same rule on its true state
-(ground position, true angles); here only the six observations are used, so a machine whose
-wheels spin in place counts as moving for as long as they spin (the wheel speed includes
-slip): what a machine with these sensors can know. Measured on field v2 (24 recorded
-fillings of four operators, `random` and `push-no-lift` on gravel and blasted rock):
-penetration and every filled loading agree to the sample; of the field's stuck fillings,
-`push-no-lift`'s (wheels spinning at about 0.3 m/s against the face) are missed here, and
-`random`'s are called stuck 1–2 s earlier (the machine creeps below V_STILL, which the
-field's true position counts as progress).
+STUCK_TIME without progress is stuck. Only the six observations are used, in the field as
+on a machine (the field steps this cycle on its measured samples, `Field.cycle`), so a machine
+whose wheels spin in place counts as moving for as long as they spin (the wheel speed includes
+slip) and ends at the time limit: what a machine with these sensors can know. (Up to field
+2.1 the field judged stuck on its true ground position and angles; on 200 counterfactual
+command programs x 4 pile states that verdict differed from this rule's on 230 of its 342
+stuck runs, so no dream, which sees only the signals, could reproduce it.)
 
 Every decision is taken on the observation of the sample it is given (the sample at time
 `state.t + dt`), exactly as the field takes it after each 15 ms step.

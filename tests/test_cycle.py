@@ -54,23 +54,17 @@ def padded(records):
 
 
 def test_cycle_matches_the_fields_phases_on_recorded_fillings(records):
+    """The field steps this cycle on its samples: the same penetration, the same end of
+    loading and the same outcome, stuck included (operators, `random`, `push-no-lift`)."""
     state, pen, end = run_cycle(padded(records))
-    n_filled = n_stuck_agree = 0
+    outcomes = set()
     for i, r in enumerate(records):
         ours = OUTCOMES[state.outcome[i]]
         assert pen[i] == r.penetration_index  # the same penetration test, on the same samples
-        if r.outcome == "filled":
-            n_filled += 1
-            assert end[i] == r.exit_index and ours == "filled"
-            assert state.loading_time[i] == pytest.approx(r.loading_time, abs=1e-6)
-        elif r.outcome == "stuck":
-            # stuck is judged from the signals here, on the true state in the field: spinning
-            # wheels look like driving (missed, then the field's exit fills the bucket)
-            assert ours in ("stuck", "filled"), (r.controller, ours)
-            n_stuck_agree += ours == "stuck"
-        if ours == "stuck":
-            assert r.outcome == "stuck", (r.controller, r.outcome)  # never stuck when it was not
-    assert n_filled >= 6 and n_stuck_agree >= 1
+        assert (ours, end[i]) == (r.outcome, r.exit_index), (r.controller, ours, r.outcome)
+        assert state.loading_time[i] == pytest.approx(r.loading_time, abs=1e-6)
+        outcomes.add(ours)
+    assert {"filled", "stuck"} <= outcomes, outcomes
 
 
 def test_stuck_and_truncated_from_signals():

@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from dreamfill.cycle import OUTCOMES
 from dreamfill.dream.table1 import TABLE1
 from dreamfill.errors import ConfigError, UserError
 from dreamfill.field import MACHINES, MATERIALS, OPERATORS, make_controller, simulate_cycles
@@ -26,7 +27,6 @@ from dreamfill.field.optimum import (
     resolve_material,
     run_policies,
 )
-from dreamfill.field.sim import OUTCOMES
 from dreamfill.signals import AGENT_DT, W1
 
 TINY = OptimumConfig(

@@ -151,14 +151,25 @@ def test_sand_is_quicker_than_blasted_rock():
 
 
 def test_push_no_lift_gets_stuck_on_every_gravel_and_rock_pile():
+    """Pushing at full throttle without lifting never fills: the machine stops in the face
+    (its ground speed falls to ~0) while its wheels spin. The cycle sees only the six signals,
+    as on a machine: a stall there would be stuck, wheels spinning in place (the wheel speed
+    includes slip) look like driving, so those fillings end at the 22.5 s limit."""
     ctrls = [make_controller("push-no-lift") for _ in GRAVEL_AND_ROCK for _ in range(2)]
     mats = [m for m in GRAVEL_AND_ROCK for _ in range(2)]
     records, _ = simulate_cycles(L576, mats, ctrls, seed=50)
-    assert [r.outcome for r in records] == ["stuck"] * len(records)
-    # stalled: the machine stops while the wheels still turn or the converter stalls
+    assert {r.outcome for r in records} <= {"stuck", "truncated"}, [r.outcome for r in records]
     for r in records:
         v = r.obs[r.penetration_index : r.exit_index, 4]
         assert v[:10].mean() > 0.3 and v[-20:].mean() < v[:10].mean()
+    # the machine itself stops: ground speed ~0 within a few seconds of penetration
+    field = Field(L576, make_piles(mats, seed=1), seed=2)
+    v_ground = np.full(len(mats), np.nan)
+    while (field.phase < DONE).any():
+        field.step(np.tile([0.0, 0.0, 1.0], (len(mats), 1)))
+        late = (field.phase == 1) & (field.t - field.t_phase > 6.0)
+        v_ground = np.where(late, field.v_g, v_ground)
+    assert np.nanmax(v_ground) < 0.05, v_ground
 
 
 def _score(records):

@@ -114,7 +114,9 @@ def test_the_machine_slows_in_the_pile_and_the_tyres_never_enter_it():
         cell = np.floor(x_tyre / 0.05).astype(int)
         worst = max(worst, float(f.h[np.arange(f.n), cell].max()))
     assert worst <= CLIMB * L576.wheel_radius + 1e-9, worst
-    assert (field.outcome == 1).all()  # pushing without lifting: stuck everywhere
+    # pushing without lifting never fills: stuck where the wheels stall, else the time limit
+    # (wheels spinning in place look like driving in the signals the cycle judges by)
+    assert np.isin(field.outcome, (1, 2)).all(), field.outcome
 
 
 def test_the_exit_brakes_and_gains_little():

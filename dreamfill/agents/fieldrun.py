@@ -3,9 +3,8 @@
 `run_fillings` runs whole cycles of N machines on N piles: the runtime turns each sample
 into the command to send (approach and exit scripted, loading from the controller with its
 hold and entry program), and the field applies it. The result is what the field weighs and
-times (its own cycle decides penetration and the end of loading on the same sample tests; it
-judges "stuck" on its true state, the runtime on the signals — a machine the field declares
-stuck is weighed as stuck).
+times (its own cycle is the runtime's, `dreamfill.cycle`, stepped on the same samples, so the
+two agree on penetration and on the end of loading).
 """
 
 from __future__ import annotations

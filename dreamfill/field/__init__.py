@@ -56,12 +56,14 @@ from dreamfill.field.pile import PileBatch, concat_piles, make_piles, relax
 from dreamfill.field.seeding import seed_sequences
 from dreamfill.field.sim import Field
 
-FIELD_VERSION = "2.1"
+FIELD_VERSION = "2.2"
 """The field's physics version, written beside every result that stands on it (calibration,
 optimum, worksites, the pipeline's results). Raise it with every change of what the field
 computes: everything learned from an older version is stale. 1: the first field; 2: engine,
 converter, the bucket's and the machine's body, honest exit; 2.1: operators' progressive lift,
-the face sliding onto the bucket's content, rock rolling back down the face."""
+the face sliding onto the bucket's content, rock rolling back down the face; 2.2: the cycle is
+`dreamfill.cycle`'s, stuck judged from the six signals as on a machine (it was the true ground
+position and angles)."""
 
 __all__ = [
     "FIELD_VERSION",

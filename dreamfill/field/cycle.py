@@ -7,11 +7,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dreamfill.cycle import APPROACH_MAX, EXIT_TIME, OUTCOMES
 from dreamfill.field.machines import Machine
 from dreamfill.field.materials import Material
 from dreamfill.field.pile import PileBatch, make_piles, relax
 from dreamfill.field.seeding import SeedLike
-from dreamfill.field.sim import APPROACH_MAX, DONE, EXIT_TIME, LOADING, OUTCOMES, Field
+from dreamfill.field.sim import DONE, LOADING, Field
 from dreamfill.signals import DT, T_LOAD_MAX
 
 

@@ -7,11 +7,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from dreamfill.cycle import OUTCOMES
 from dreamfill.errors import ConfigError
 from dreamfill.field.machines import MACHINES, Machine
 from dreamfill.field.materials import MATERIALS, Material
 from dreamfill.field.pile import make_piles, relax
-from dreamfill.field.sim import APPROACH, DONE, LOADING, OUTCOMES, Field
+from dreamfill.field.sim import APPROACH, DONE, LOADING, Field
 from dreamfill.signals import ACT_HIGH, ACT_LOW, OBS_HIGH, OBS_LOW, W1
 
 

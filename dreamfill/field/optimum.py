@@ -31,13 +31,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from dreamfill.cycle import APPROACH_MAX, EXIT_TIME, OUTCOMES
 from dreamfill.errors import ConfigError
 from dreamfill.field.machines import MACHINES, Machine
 from dreamfill.field.materials import MATERIALS, Material
 from dreamfill.field.operators import OPERATORS, make_controller
 from dreamfill.field.pile import PileBatch, make_piles
 from dreamfill.field.seeding import seed_sequences
-from dreamfill.field.sim import APPROACH_MAX, DONE, EXIT_TIME, LOADING, OUTCOMES, Field
+from dreamfill.field.sim import DONE, LOADING, Field
 from dreamfill.signals import ACT_HIGH, ACT_LOW, AGENT_DT, DT, T_LOAD_MAX, W1
 from dreamfill.table1 import TABLE1
 

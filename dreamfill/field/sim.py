@@ -19,17 +19,28 @@ One `Field.step` advances every machine by DT (FIELD.md, second version):
   repose, not the rating's 2:1; mass is conserved;
 - the exit keeps the loading physics: the machine brakes (≤ μ·N) before it backs away.
 
-The bucket-filling cycle of §4.2 lives here too, once, for every user: approach with the bucket
-flat at 50 % throttle until `f_lift` exceeds the penetration threshold, loading under the
-controller, exit (tilt fully back, brake, back out) and weighing. All state is NumPy arrays
-[N]; each machine has its own random stream, so a batch of N and N batches of one with the
-same seeds give the same numbers.
+The bucket-filling cycle of §4.2 is `dreamfill.cycle`'s, the one every user runs: `Field.cycle`
+is a `CycleState` stepped by `cycle_step` on each new sample of the six signals (approach with
+the bucket flat at 50 % throttle until `f_lift` exceeds the penetration threshold, loading
+under the controller until the exit tilt angle, stuck — no progress in the signals for 2 s —
+or 22.5 s, exit: tilt fully back, brake, back out), then weighing. So the field decides the
+end of a filling exactly as the runtime on a machine and the dream do, from what the sensors
+show. All state is NumPy arrays [N]; each machine has its own random stream, so a batch of N
+and N batches of one with the same seeds give the same numbers.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from dreamfill.cycle import (
+    EXIT_THROTTLE,
+    EXIT_TIME,
+    CycleState,
+    Phase,
+    cycle_init,
+    cycle_step,
+)
 from dreamfill.errors import ConfigError
 from dreamfill.field.machines import Machine
 from dreamfill.field.physics import (
@@ -50,23 +61,12 @@ from dreamfill.signals import (
     ACT_LOW,
     APPROACH_THROTTLE,
     DT,
-    F_LIFT_PENETRATION,
     OBS_HIGH,
     OBS_LOW,
-    STUCK_TIME,
-    T_LOAD_MAX,
-    THETA_TILT_EXIT,
 )
 
-APPROACH, LOADING, EXIT, DONE = 0, 1, 2, 3
-"""Cycle phases (§4.2); DONE: weighed, the machine waits."""
-EXIT_TIME = 2.0
-"""Duration of the exit phase [s]: tilt back, break out, back away; weighed at its end."""
-EXIT_THROTTLE = 0.6
-"""Throttle through the exit: the operator brakes (then reverses) and revs for tilt and lift."""
-APPROACH_MAX = 15.0
-"""An approach that has not penetrated after this long [s] is given up (truncated)."""
-OUTCOMES = ("filled", "stuck", "truncated")
+APPROACH, LOADING, EXIT, DONE = (int(p) for p in Phase)
+"""Cycle phases (§4.2, `cycle.Phase`); DONE: weighed, the machine waits."""
 
 # [est] Sensor noise (std, signal units) in OBSERVATIONS order, plus a relative part on forces.
 SENSOR_STD = np.array([0.1, 0.1, 2.0, 2.0, 0.02, 1.0])
@@ -213,19 +213,38 @@ class Field:
         self.grain = z.copy()
         self.f_t = z.copy()
         self.f_lift, self.f_tilt = z.copy(), z.copy()
-        self.t = z.copy()
-        self.phase = np.zeros(n, dtype=np.int8)
-        self.t_phase = z.copy()  # time when the current phase began
-        self.progress = np.zeros((n, 3))  # best x_m, theta_lift, theta_tilt since penetration
-        self.t_progress = z.copy()
-        self.outcome = np.full(n, -1, dtype=np.int8)  # index into OUTCOMES once decided
+        self.cycle: CycleState = cycle_init(n)
         self.mass_true = np.full(n, np.nan)
         self.mass_weighed = np.full(n, np.nan)
-        self.loading_time = np.full(n, np.nan)
         self.peak_f = np.zeros((n, 2))  # peak f_lift, f_tilt during loading [kN]
         self.last_cmd = np.zeros((n, 3), dtype=np.float32)
         self.obs = self._measure()
         return self.obs
+
+    @property
+    def t(self) -> np.ndarray:
+        """[N] time since the cycle start [s] (the cycle's clock)."""
+        return self.cycle.t
+
+    @property
+    def phase(self) -> np.ndarray:
+        """[N] int8 `cycle.Phase` of each machine."""
+        return self.cycle.phase
+
+    @property
+    def t_phase(self) -> np.ndarray:
+        """[N] time the current phase began [s]."""
+        return self.cycle.t_phase
+
+    @property
+    def outcome(self) -> np.ndarray:
+        """[N] int8 index into `cycle.OUTCOMES` once loading has ended, −1 before."""
+        return self.cycle.outcome
+
+    @property
+    def loading_time(self) -> np.ndarray:
+        """[N] penetration to the end of loading [s]; NaN before."""
+        return self.cycle.loading_time
 
     def scripted(self) -> np.ndarray:
         """Commands of the approach and exit phases (§4.2) for every machine [N, 3]."""
@@ -257,41 +276,17 @@ class Field:
             cmd[load] = _clip(u[load], ACT_LOW, ACT_HIGH)
         self.last_cmd = cmd.astype(np.float32)
         self._physics(cmd)
-        self.t = self.t + DT
         self.obs = self._measure()
         self._advance_phase()
         return self.obs
 
     def _advance_phase(self) -> None:
-        obs, t = self.obs, self.t
-        pen = (self.phase == APPROACH) & (obs[:, 3] > F_LIFT_PENETRATION)
-        gave_up = (self.phase == APPROACH) & (t > APPROACH_MAX)
-        self.phase[pen] = LOADING
-        self.t_phase[pen] = t[pen]
-        self.t_progress[pen] = t[pen]
-        self.progress[pen] = np.stack([self.x_m, self.theta_lift, self.theta_tilt], 1)[pen]
-
-        load = self.phase == LOADING
-        state = np.stack([self.x_m, self.theta_lift, self.theta_tilt], 1)
-        gain = state - self.progress > np.array([0.02, np.radians(0.5), np.radians(0.5)])
-        moved = load & gain.any(axis=1)
-        self.progress[moved] = np.maximum(self.progress[moved], state[moved])
-        self.t_progress[moved] = t[moved]
-        self.peak_f[load] = np.maximum(self.peak_f[load], obs[load][:, [3, 2]])
-        filled = load & (obs[:, 0] >= THETA_TILT_EXIT)
-        stuck = load & ~filled & (t - self.t_progress >= STUCK_TIME)
-        trunc = load & ~filled & ~stuck & (t - self.t_phase >= T_LOAD_MAX - 1e-9)
-        for code, mask in ((0, filled), (1, stuck), (2, trunc | gave_up)):
-            self.outcome[mask] = code
-        end = filled | stuck | trunc
-        self.loading_time[end] = t[end] - self.t_phase[end]
-        to_exit = end | gave_up
-        self.phase[to_exit] = EXIT
-        self.t_phase[to_exit] = t[to_exit]
-
-        done = (self.phase == EXIT) & (t - self.t_phase >= EXIT_TIME - 1e-9)
+        """The cycle's step on the new sample (time moves on by DT), then the weighing."""
+        self.cycle, events = cycle_step(self.cycle, self.obs)
+        load = (self.phase == LOADING) | events.loading_ended
+        self.peak_f[load] = np.maximum(self.peak_f[load], self.obs[load][:, [3, 2]])
+        done = events.done
         if done.any():
-            self.phase[done] = DONE
             self.mass_true[done] = self.piles.density[done] * self.volume[done]
             err = _clip(self._noise[done, self._k_noise - 1, 7], -2.0, 2.0)
             self.mass_weighed[done] = self.mass_true[done] * (1.0 + self.g.weigh_error * err)
