@@ -173,10 +173,14 @@ def targets(rows: list[dict]) -> list[dict]:
             ", ".join(f"{m}: {p}" for m, p in best.items()))  # fmt: skip
     hard = [m for m in mats if not m.startswith("sand")]
     if "push-no-lift" in {r["policy"] for r in rows}:
+        # The machine stops in the face; the cycle, which reads only the six signals, calls a
+        # stall stuck and wheels spinning in place (they look like driving) end at 22.5 s.
+        ok = per("success_rate", ["push-no-lift"], hard)
         stuck = per("stuck_rate", ["push-no-lift"], hard)
-        add("push-no-lift gets stuck on every gravel and rock pile",
-            all(v == 1.0 for v in stuck.values()),
-            f"stuck share {min(stuck.values()):.0%}-{max(stuck.values()):.0%}")  # fmt: skip
+        add("push-no-lift gets stuck on every gravel and rock pile (never fills)",
+            all(v == 0.0 for v in ok.values()),
+            f"filled {max(ok.values()):.0%}; stuck by the signals {min(stuck.values()):.0%}-"
+            f"{max(stuck.values()):.0%}, the rest spin their wheels to 22.5 s")  # fmt: skip
     if ops and "random" in {r["policy"] for r in rows}:
         rs, os_ = per("score", ["random"], mats), per("score", ops, mats)
         add("random scores under half the operators' (reward min(m/w1,1), 0 if not filled)",
