@@ -33,14 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dreamfill.cycle import (
-    EXIT_THROTTLE,
-    EXIT_TIME,
-    CycleState,
-    Phase,
-    cycle_init,
-    cycle_step,
-)
+from dreamfill.cycle import CycleState, Phase, cycle_init, cycle_step, scripted_command
 from dreamfill.errors import ConfigError
 from dreamfill.field.machines import Machine
 from dreamfill.field.physics import (
@@ -247,19 +240,10 @@ class Field:
         return self.cycle.loading_time
 
     def scripted(self) -> np.ndarray:
-        """Commands of the approach and exit phases (§4.2) for every machine [N, 3]."""
-        obs = self.obs
-        cmd = np.zeros((self.n, 3))
-        # approach: bucket flat on the ground, 50 % throttle
-        cmd[:, 0] = _clip(-0.2 * obs[:, 0], -1, 1)
-        cmd[:, 1] = _clip(-0.2 * obs[:, 1], -1, 1)
-        cmd[:, 2] = APPROACH_THROTTLE
-        ex = self.phase >= EXIT
-        cmd[ex, 0] = 1.0
-        cmd[ex, 1] = np.where(self.t[ex] - self.t_phase[ex] < EXIT_TIME, 0.5, 0.0)
-        cmd[ex, 2] = EXIT_THROTTLE  # engine speed for the hydraulics; braking, then reverse
-        cmd[self.phase == DONE] = 0.0
-        return cmd
+        """Commands of the approach and exit phases (§4.2) for every machine [N, 3]: the
+        cycle's (`cycle.scripted_command`); zeros while loading (the controller's part) and
+        once weighed."""
+        return scripted_command(self.cycle, self.obs)
 
     def step(self, u_loading: np.ndarray | None = None) -> np.ndarray:
         """Advance every machine by DT; `u_loading` [N, 3] drives those in the loading phase.
