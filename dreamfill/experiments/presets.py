@@ -114,7 +114,7 @@ QUICK = PipelinePreset(
     agent=AGENT_PRESETS["quick"],
 )
 """`make demo`: ~1 000 recorded fillings and 600 of exploring operators with dithered
-commands, the 128-unit residual world model (`dream`), PPO (Table 1) for 3 000 dream episodes
+commands, the 64-unit residual world model (`dream`), PPO (Table 1) for 3 000 dream episodes
 from the operators' median command, three seeds and the dream's best, 10 trials on three
 materials."""
 

@@ -25,17 +25,18 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
     "quick": ModelConfig(hidden_size=64, n_mixtures=3),
     # The paper's architecture; what differs is in TRAIN_PRESETS["dreamfill"].
     "dreamfill": ModelConfig(hidden_size=512, n_mixtures=3),
-    # Predicting increments, 128 units; the rest is in TRAIN_PRESETS["dream"]. Against quick's
-    # 64 units on the quick pipeline's data (one training each, on field 2.1 and 2.2), 128 ran
-    # free after priming far better (h = dream, ÷ std; θ_tilt, θ_lift, f_tilt, f_lift, v,
-    # τ_pull; field 2.2: 0.73 / 0.73 / 0.53 / 0.75 / 0.89 / 0.56 against 0.72 / 0.92 / 0.56 /
-    # 0.87 / 1.72 / 1.26), with a counterfactual filled/stuck disagreement of 5.1 % (64:
-    # 12.0 %) and time Spearman 0.57 (0.47), and PPO on it transferred: on field 2.2 its three
-    # seeds' dreams promised 7.3-7.6 t where the field weighed 7.3-7.7 t, and gravel-0-64's
-    # field test gave 7 877 kg in 6.07 s (on 64 units: 5 635 kg in 3.46 s, a quick
-    # curl-back). Its mass at h = dream on the validation set is worse: 16.9 % MAPE (64:
-    # 9.4 %; predicting the training mean 10.3 %). 64 units for 100 epochs: h = dream v 5.7.
-    "dream": ModelConfig(hidden_size=128, n_mixtures=3, residual=True),
+    # quick's size, predicting increments; the rest is in TRAIN_PRESETS["dream"]. Tried and not
+    # taken: 128 units (three trainings on the quick pipeline's data, field 2.1 and 2.2). They
+    # ran free after priming better (h = dream, ÷ std; θ_tilt, θ_lift, f_tilt, f_lift, v,
+    # τ_pull, field 2.2: 0.73 / 0.73 / 0.53 / 0.75 / 0.89 / 0.56 against 0.72 / 0.92 / 0.56 /
+    # 0.87 / 1.72 / 1.26), with a counterfactual filled/stuck disagreement of 5.1-7.1 %
+    # (64: 9.9-16.1 %). But their mass at h = dream was 12.7-16.9 % MAPE, worse than
+    # predicting the training mean (10.3 %; 64: 5.5-10.1 %). PPO's outcome depended on the
+    # training, as on 64 units: one 128-unit dream transferred (gravel-0-64 7 877 kg in
+    # 6.07 s), the next one (the same data in another file order) was exploited (its chosen
+    # seed promised 7.8 t, weighed 6.4 t on the training piles, 5 665 kg in 3.55 s on
+    # gravel-0-64). 64 units for 100 epochs: h = dream v 5.7.
+    "dream": ModelConfig(hidden_size=64, n_mixtures=3, residual=True),
 }
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(batch_size=64, lr=1e-3, max_epochs=100, patience=10),
@@ -55,8 +56,8 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # 1.23 / 1.37, mass MAPE 6.3 %, but h = 1 3–4× worse, counterfactual mass Spearman −0.27
     # and disagreement 41 %). No candidate met the issue's counterfactual targets.
     "dreamfill": TrainConfig(batch_size=64, lr=1e-3, max_epochs=100, patience=10, filter=False),
-    # The quick model for a dream an agent can trust (issue 10's end-to-end check): a small
-    # model predicting increments (residual), trained on all fillings (filter off: the light
+    # The quick model for a dream an agent can trust (issue 10's end-to-end check): quick's
+    # size predicting increments (residual), trained on all fillings (filter off: the light
     # and stuck ones are what a bad command costs) of the worksite plus exploring operators
     # with dithered commands (`logs.worksite.explore_sets`, what `pipeline --preset quick`
     # trains it on). Measured on field 2.1, quick data (eval-wm --counterfactual on the
