@@ -146,6 +146,11 @@ def _pump_share(force: np.ndarray, f_max: float) -> np.ndarray:
     return power * _clip((f_max - force) / (RELIEF_BAND * f_max), 0.0, 1.0)
 
 
+def _cycle_view(name: str, doc: str) -> property:
+    """A read-only attribute of `Field` that is the array `name` of its `CycleState`."""
+    return property(lambda self: getattr(self.cycle, name), doc=doc)
+
+
 class Field:
     """N machines of one type on N piles (one pile each, in `piles` order)."""
 
@@ -214,30 +219,16 @@ class Field:
         self.obs = self._measure()
         return self.obs
 
-    @property
-    def t(self) -> np.ndarray:
-        """[N] time since the cycle start [s] (the cycle's clock)."""
-        return self.cycle.t
-
-    @property
-    def phase(self) -> np.ndarray:
-        """[N] int8 `cycle.Phase` of each machine."""
-        return self.cycle.phase
-
-    @property
-    def t_phase(self) -> np.ndarray:
-        """[N] time the current phase began [s]."""
-        return self.cycle.t_phase
-
-    @property
-    def outcome(self) -> np.ndarray:
-        """[N] int8 index into `cycle.OUTCOMES` once loading has ended, −1 before."""
-        return self.cycle.outcome
-
-    @property
-    def loading_time(self) -> np.ndarray:
-        """[N] penetration to the end of loading [s]; NaN before."""
-        return self.cycle.loading_time
+    # The cycle's state, read as the field's own (views of `self.cycle`, never copies).
+    t = _cycle_view("t", "[N] time since the cycle start [s] (the cycle's clock).")
+    phase = _cycle_view("phase", "[N] int8 `cycle.Phase` of each machine.")
+    t_phase = _cycle_view("t_phase", "[N] time the current phase began [s].")
+    outcome = _cycle_view(
+        "outcome", "[N] int8 index into `cycle.OUTCOMES` once loading has ended, −1 before."
+    )
+    loading_time = _cycle_view(
+        "loading_time", "[N] penetration to the end of loading [s]; NaN before."
+    )
 
     def scripted(self) -> np.ndarray:
         """Commands of the approach and exit phases (§4.2) for every machine [N, 3]: the
