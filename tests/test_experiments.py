@@ -174,7 +174,8 @@ def test_dream_test_takes_each_dream_where_it_ends(tiny):
     fills = np.arange(min(len(priming), 4))
     together = run_in_dream(ctrl, dreamer, fills, 0)
     alone = [run_in_dream(ctrl, dreamer, fills[i : i + 1], 0) for i in range(len(fills))]
-    assert len(set(together["time"] - priming.lengths[fills] * 0.015)) > 1  # they end apart
+    after_priming = together["time"] - priming.lengths[fills] * 0.015
+    assert np.ptp(after_priming) > 0.1  # they end apart (the old code gave them one end)
     for key in ("time", "mass", "filled"):
         np.testing.assert_allclose(together[key], [a[key][0] for a in alone], rtol=1e-4)
 

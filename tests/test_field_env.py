@@ -46,9 +46,10 @@ def test_push_no_lift_never_fills_with_zero_reward_and_nan_action_is_an_error():
         _, reward, terminated, truncated, info = env.step(np.array([0.0, 0.0, 1.0]))
         done, n = terminated or truncated, n + 1
     # wheels spinning in the face look like driving in the signals: the time limit ends it
-    assert info["outcome"] in ("stuck", "truncated") and reward == 0.0 and not info["success"]
-    assert terminated == (info["outcome"] == "stuck") and truncated != terminated
-    assert n * ACTION_REPEAT * 0.015 <= T_LOAD_MAX + ACTION_REPEAT * 0.015
+    assert info["outcome"] == "truncated" and truncated and not terminated
+    assert reward == 0.0 and not info["success"]
+    assert info["loading_time"] == pytest.approx(T_LOAD_MAX, abs=0.016)
+    assert n == -(-round(T_LOAD_MAX / 0.015) // ACTION_REPEAT)  # every agent step to the limit
 
 
 def test_out_of_range_actions_saturate_like_a_valve():

@@ -14,7 +14,7 @@ from dreamfill.field import (
 )
 from dreamfill.field.seeding import seed_sequences
 from dreamfill.field.sim import DONE, heap_factor
-from dreamfill.signals import OBS_HIGH, OBS_LOW
+from dreamfill.signals import OBS_HIGH, OBS_LOW, T_LOAD_MAX
 
 L576 = MACHINES["L576"]
 GRAVEL_AND_ROCK = [m for m in MATERIALS if not m.startswith("sand")]
@@ -159,6 +159,8 @@ def test_push_no_lift_gets_stuck_on_every_gravel_and_rock_pile():
     mats = [m for m in GRAVEL_AND_ROCK for _ in range(2)]
     records, _ = simulate_cycles(L576, mats, ctrls, seed=50)
     assert {r.outcome for r in records} <= {"stuck", "truncated"}, [r.outcome for r in records]
+    for r in records:  # truncated: at the 22.5 s limit; stuck: before it
+        assert (r.outcome == "truncated") == (abs(r.loading_time - T_LOAD_MAX) < 1e-6), r
     for r in records:
         v = r.obs[r.penetration_index : r.exit_index, 4]
         assert v[:10].mean() > 0.3 and v[-20:].mean() < v[:10].mean()

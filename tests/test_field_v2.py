@@ -8,7 +8,7 @@ from dreamfill.errors import ConfigError
 from dreamfill.field import MACHINES, Field, Machine, make_controller, make_piles, simulate_cycles
 from dreamfill.field.physics import Geometry, converter, engine_torque_max
 from dreamfill.field.sim import CLIMB, DONE, EXIT, LOADING
-from dreamfill.signals import DT
+from dreamfill.signals import DT, T_LOAD_MAX
 
 L576 = MACHINES["L576"]
 MATS = ["sand-0-4", "gravel-0-64", "gravel-32-63", "blasted-rock-0-200"]
@@ -117,6 +117,8 @@ def test_the_machine_slows_in_the_pile_and_the_tyres_never_enter_it():
     # pushing without lifting never fills: stuck where the wheels stall, else the time limit
     # (wheels spinning in place look like driving in the signals the cycle judges by)
     assert np.isin(field.outcome, (1, 2)).all(), field.outcome
+    at_limit = np.isclose(field.loading_time, T_LOAD_MAX, atol=1e-6)
+    assert (at_limit == (field.outcome == 2)).all(), (field.outcome, field.loading_time)
 
 
 def test_the_exit_brakes_and_gains_little():
