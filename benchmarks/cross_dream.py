@@ -6,7 +6,7 @@
 
 Every policy (a `wm_controller` directory, trained in the dream of the world model named
 before `=`) runs in the dream of every world model, by the dream test's runtime rules
-(`experiments.dreamtest.run_in_dream`: its own world model reads the dream's samples beside it,
+(`dream.drive.run_in_dream`: its own world model reads the dream's samples beside it,
 as on a machine), primed on the same fillings of `--data`. Each is scored by the discounted
 return (γ = 0.99 per 225 ms, min(m / w1, 1) when filled). With `--field` (each policy's
 field mass and loading time, e.g. from its run's `eval.csv`), it prints the rank agreement
@@ -24,10 +24,10 @@ import torch
 
 from dreamfill.agents.wm import load_wm_controller
 from dreamfill.dream.core import Dreamer, load_world
+from dreamfill.dream.drive import discounted_return, run_in_dream
 from dreamfill.dream.fidelity import spearman
 from dreamfill.dream.priming import build_priming_set
 from dreamfill.errors import UserError
-from dreamfill.experiments.dreamtest import run_in_dream
 from dreamfill.savedmodel import write_json_atomic
 from dreamfill.signals import ACTION_REPEAT, DT
 from dreamfill.table1 import TABLE1
@@ -41,11 +41,6 @@ def named(items: list[str], flag: str) -> dict[str, str]:
             raise SystemExit(f"error: {flag} {item!r}: expected NAME=VALUE")
         out[name] = value
     return out
-
-
-def discounted(run: dict, w1: float, gamma: float) -> np.ndarray:
-    steps = run["time"] / (DT * ACTION_REPEAT)
-    return np.minimum(run["mass"] / w1, 1.0) * run["filled"] * gamma**steps
 
 
 def main() -> None:
@@ -91,7 +86,7 @@ def main() -> None:
         for w, dreamer in dreamers.items():
             run = run_in_dream(controller, dreamer, fills, args.seed)
             row[w] = {"mass": float(run["mass"].mean()), "time": float(run["time"].mean()),
-                      "return": float(discounted(run, TABLE1.w1, TABLE1.gamma).mean())}
+                      "return": float(discounted_return(run).mean())}
         table[name] = {"trained_in": world, "dir": directory, "dreams": row}
         print(f"{name:7}" + "".join(f"{r['mass']:10.0f} {r['time']:5.2f} {r['return']:.3f}"
                                     for r in row.values()), flush=True)

@@ -48,6 +48,9 @@ LAST = "last"
 """In a training run directory: the latest model, with the state to resume from."""
 MODELS = "models"
 """In a pipeline output directory: where models live by name."""
+ENSEMBLE = "ensemble.json"
+"""In an ensemble directory (`train-wm --ensemble K`): the members' run directories, in order
+({"members": ["member-0", …], …}). Each member is an ordinary training run directory."""
 
 
 def signals_fingerprint() -> list[dict]:
@@ -254,9 +257,12 @@ def resolve(directory: str | Path, what: str = "saved model") -> Path:
 
 def find_model(path: str | Path, name: str) -> Path:
     """Resolve a model by name: `path/models/<name>`, `path/<name>` (path = a models
-    directory), or `path` itself (a model or training run directory)."""
+    directory), or `path` itself (a model or training run directory). An ensemble directory
+    is returned as it is (its loader reads the members)."""
     path = Path(path)
     for candidate in (path / MODELS / name, path / name):
+        if (candidate / ENSEMBLE).is_file():
+            return candidate
         if (candidate / META).is_file() or (candidate / BEST / META).is_file():
             return resolve(candidate)
     if (path / META).is_file() or (path / BEST / META).is_file():

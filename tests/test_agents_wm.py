@@ -226,18 +226,24 @@ def test_imitation_start_fits_the_recorded_commands(data):
     assert after < 0.2 * before
 
 
-def test_guard_trains_on_an_ensemble_and_halts_dreams(data, tmp_path):
-    """--guard terminate with a tiny threshold halts dreams (recorded in curves.csv); a guard
-    on a single model is refused."""
-    root, path, fills = data
-    import json as _json
-
-    ens = tmp_path / "ens"
+@pytest.fixture(scope="module")
+def ensemble(data):
+    """A two-member ensemble directory of untrained world models (different weights)."""
+    root, _, fills = data
+    ens = root / "ens"
     for k in range(2):
         torch.manual_seed(k)
         model = WorldModel(ModelConfig(hidden_size=8, n_mixtures=2)).eval()
         save_checkpoint(ens / f"member-{k}", model, Normalizer.fit(fills), {"note": "untrained"})
-    (ens / "ensemble.json").write_text(_json.dumps({"members": ["member-0", "member-1"]}))
+    (ens / "ensemble.json").write_text(json.dumps({"members": ["member-0", "member-1"]}))
+    return ens
+
+
+def test_guard_trains_on_an_ensemble_and_halts_dreams(data, ensemble, tmp_path):
+    """--guard terminate with a tiny threshold halts dreams (recorded in curves.csv); a guard
+    on a single model is refused."""
+    root, path, fills = data
+    ens = ensemble
     config = AgentConfig(episodes=4, n_envs=2, n_steps=8, eval_every=4, eval_dreams=2,
                          field_fillings=0, guard="terminate", guard_threshold=1e-6)  # fmt: skip
     train_agent(ens, path, tmp_path / "agent", config, progress=False)
@@ -245,6 +251,63 @@ def test_guard_trains_on_an_ensemble_and_halts_dreams(data, tmp_path):
     assert curves["halted"].sum() == len(curves) and (curves["reward"] == 0).all()
     with pytest.raises(ConfigError, match="ensemble"):
         train_agent(root / "wm", path, tmp_path / "single", config, progress=False)
+
+
+def test_restarts_chosen_in_the_other_members_dreams(data, ensemble):
+    """choose = others: restart k trains beside ensemble member k mod K (saved with it) and is
+    judged by its best/ policy's discounted return in the other member's dream; the highest
+    is the controller. Without an ensemble, or with one restart, it is refused."""
+    from dreamfill import savedmodel
+    from dreamfill.dream.core import Dreamer, load_world
+    from dreamfill.dream.drive import discounted_return, run_in_dream
+    from dreamfill.dream.priming import build_priming_set
+
+    root, path, _ = data
+    out = root / "agent-others"
+    config = AgentConfig(episodes=2, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
+                         field_fillings=0, restarts=3, choose="others", choose_dreams=3,
+                         seed=3)  # fmt: skip
+    train_agent(ensemble, path, out, config, progress=False)
+    info = json.loads((out / "restarts.json").read_text())
+    runs = info["runs"]
+    assert info["select"] == "others_return" and [x["member"] for x in runs] == [0, 1, 0]
+    won = next(x for x in runs if x["chosen"])
+    assert won["others_return"] == max(x["others_return"] for x in runs)
+    for x in runs:
+        run = out / "restarts" / f"seed-{x['seed']}"
+        member = ensemble / f"member-{x['member']}"
+        copied = run / "best" / "world_model" / "weights.pt"
+        assert savedmodel.sha256(copied) == savedmodel.sha256(member / "weights.pt")
+        assert len(x["others_returns"]) == 1
+    # The judgement, redone by hand for the first run in member 1's dream.
+    ctrl = load_wm_controller(out / "restarts" / "seed-3" / "best")
+    worlds, norm, name = load_world(ensemble / "member-1", device="cpu")
+    dreamer = Dreamer(worlds, norm, build_priming_set(path, norm, ticks=ctrl.entry.ticks),
+                      config.kappa, name)  # fmt: skip
+    fills = np.random.default_rng([3, 0xC4]).integers(len(dreamer.priming), size=3)
+    expected = discounted_return(run_in_dream(ctrl, dreamer, fills, 3)).mean()
+    assert runs[0]["others_returns"][0] == pytest.approx(expected, rel=1e-6)
+    with pytest.raises(ConfigError, match="ensemble"):
+        train_agent(root / "wm", path, root / "others-single", config, progress=False)
+    with pytest.raises(ConfigError, match="restarts >= 2"):
+        train_agent(ensemble, path, root / "others-one", replace(config, restarts=1),
+                    progress=False)  # fmt: skip
+
+
+def test_member_picks_the_world_model_the_policy_runs_beside(data, ensemble):
+    root, path, _ = data
+    out = root / "agent-member"
+    config = AgentConfig(episodes=2, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
+                         field_fillings=0, member=1)  # fmt: skip
+    train_agent(ensemble, path, out, config, progress=False)
+    from dreamfill import savedmodel
+
+    assert savedmodel.sha256(out / "last" / "world_model" / "weights.pt") == savedmodel.sha256(
+        ensemble / "member-1" / "weights.pt"
+    )
+    with pytest.raises(ConfigError, match="member 2"):
+        train_agent(ensemble, path, root / "agent-member-2", replace(config, member=2),
+                    progress=False)  # fmt: skip
 
 
 def test_transfer_check_runs_dream_against_field(data):

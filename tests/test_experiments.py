@@ -39,8 +39,11 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
         assert 0 < r["mass_mean"] < 20_000 and r["time_mean"] >= 0
     assert saved["world_model"]["mass_mape"] > 0
     assert TINY.explore  # the exploring operators' stage runs too
-    wm_meta = json.loads((out / "models/world_model/best/meta.json").read_text())
-    assert "explore-" in json.dumps(wm_meta)  # the world model learnt from them
+    for k in range(TINY.world_model_members):  # an ensemble, as quick's
+        wm_meta = json.loads((out / f"models/world_model/member-{k}/best/meta.json").read_text())
+        assert "explore-" in json.dumps(wm_meta)  # the world model learnt from them
+    choice = json.loads((out / "models/wm_controller/restarts.json").read_text())
+    assert choice["select"] == "others_return" and len(choice["runs"]) == 2
     assert set(saved["timings"]) >= {"worksite", "label", "explore", "world_model", "wm_controller",
                                      "baseline", "baseline_rl", "field_test_gravel-0-64",
                                      "dream_test_gravel-0-64"}  # fmt: skip
@@ -162,8 +165,8 @@ def test_dream_test_takes_each_dream_where_it_ends(tiny):
     import numpy as np
 
     from dreamfill.dream.core import Dreamer, load_world
+    from dreamfill.dream.drive import run_in_dream
     from dreamfill.dream.priming import build_priming_set
-    from dreamfill.experiments.dreamtest import run_in_dream
     from dreamfill.experiments.fieldtest import load_controllers
 
     out, _ = tiny
@@ -223,6 +226,16 @@ def test_a_new_field_version_makes_the_field_stages_stale(tmp_path, monkeypatch)
     on_field = {"worksite", "validation", "imitation", "explore", "wm_controller",
                 "baseline_rl"}
     assert on_field | {f"field_test_{m}" for m in TINY.materials} == changed
+
+
+def test_choosing_in_other_members_dreams_needs_an_ensemble():
+    import dataclasses
+
+    from dreamfill.errors import ConfigError
+
+    bad = dataclasses.replace(TINY, world_model_members=1)
+    with pytest.raises(ConfigError, match="world_model_members >= 2"):
+        bad.check()
 
 
 def test_explore_sets_of_one_material_are_refused():

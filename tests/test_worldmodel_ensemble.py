@@ -80,6 +80,20 @@ def test_ensemble_resume_ends_with_the_same_weights(fills, tmp_path):
         assert all(torch.equal(a[k], b[k]) for k in a), member
 
 
+def test_members_trained_side_by_side_equal_one_after_another(fills, tmp_path):
+    """jobs = 2: members in two worker processes (one torch thread each, as this test's) end
+    with the weights of the same members trained one after another."""
+    one = dataclasses.replace(CFG, max_epochs=1)
+    _ens(fills, tmp_path / "seq", k=3, config=one)
+    results = _ens(fills, tmp_path / "par", k=3, config=one, jobs=2)
+    assert [r.out.name for r in results] == ["member-0", "member-1", "member-2"]
+    assert all(r.finished for r in results)
+    for member in ("member-0", "member-1", "member-2"):
+        a = _weights(tmp_path / "seq" / member / "last")
+        b = _weights(tmp_path / "par" / member / "last")
+        assert all(torch.equal(a[k], b[k]) for k in a), member
+
+
 # --- the ensemble dream ----------------------------------------------------------------------
 
 

@@ -23,8 +23,15 @@ SB3's zero mean, no dream on the quick model ever reached the exit angle in 2 00
 PPO saw only zero rewards. `operator` starts from the constant median command instead.
 
 **Guard** (`AgentConfig.guard`): with a `train-wm --ensemble K` world model, the dreams
-follow member 0 (the one saved with the policy and run beside it) and the other members judge:
+follow `member` (the one saved with the policy and run beside it) and the other members judge:
 `penalty` (MOPO) or `terminate` (MOReL halt), see `dreamfill.dream.env`.
+
+**Restarts and the choice among them** (`AgentConfig.restarts`, `choose`): PPO's outcome
+varies widely from seed to seed, so several runs train and one is kept, judged in dreams
+alone (never the test pile). `own` keeps the run its own dream rates best; but a policy's
+own dream rewards exactly the errors that policy learned to exploit. With an ensemble
+(`choose = others`) restart k trains beside member k mod K and is judged in the other
+members' dreams, which share the data but not those errors (`judge_in_other_dreams`).
 
 **Evaluation.** Every `eval_every` episodes a separate batch of dreams runs the policy without
 exploration noise (the mean action) for one episode each (mean reward, predicted mass, loading
@@ -78,7 +85,7 @@ from dreamfill.dataset import Normalizer, fingerprint
 from dreamfill.errors import CheckpointError, ConfigError
 from dreamfill.signals import ACTION_REPEAT, ACTIONS, DT, OBSERVATIONS, prime_length
 from dreamfill.table1 import TABLE1
-from dreamfill.worldmodel.checkpoint import load_checkpoint, resolve_checkpoint
+from dreamfill.worldmodel.checkpoint import load_checkpoint, resolve_checkpoint, world_members
 from dreamfill.worldmodel.model import WorldModel
 
 KIND = "wm_controller"
@@ -151,9 +158,22 @@ class AgentConfig:
     """Seed of PPO, the dreams and the field evaluation."""
     restarts: int = 1
     """Independent PPO runs, seeds `seed` … `seed + restarts − 1` (in `DIR/restarts/seed-S/`);
-    the one whose last evaluation has the highest dream reward is the controller (copied to
-    `DIR`, the choice in `DIR/restarts.json`). Chosen in the dream alone, as `select`: one
-    PPO seed's outcome varies widely (see AGENT_PRESETS["quick"])."""
+    the one `choose` rates best is the controller (copied to `DIR`, the choice and every
+    run's scores in `DIR/restarts.json`). One PPO seed's outcome varies widely (see
+    AGENT_PRESETS["quick"])."""
+    choose: str = "own"
+    """How the restarts' controller is chosen, in dreams alone: `own`, the highest dream
+    reward of each run's last evaluation, in the dream it trained in; `others` (needs a
+    `train-wm --ensemble K` world model, K ≥ 2), restart k trains beside member k mod K and
+    is judged in the other members' dreams by the discounted return (γ per agent step) of its
+    `best/` policy, driven by the runtime's rules with its own world model reading the
+    dreams' samples (`dream.drive.run_in_dream`, the dream test's rules). A policy's own
+    dream rewards the errors it learned to exploit; another member's does not share them."""
+    choose_dreams: int = 64
+    """Dreams per judging member with `choose = others` (primed on the training fillings)."""
+    member: int = 0
+    """Ensemble member (of a `train-wm --ensemble K` world model) the dreams follow and the
+    controller runs beside and is saved with. Without a guard only that member is stepped."""
     device: str = "cpu"
     """Torch device of the dreams and the policy."""
 
@@ -546,11 +566,21 @@ RESTARTS = "restarts"
 """Subdirectory of the restarts' own runs (`AgentConfig.restarts`)."""
 
 
+CHOICES = ("own", "others")
+
+
 def _train_restarts(
     model_dir: str | Path, data: str | Path, out: Path, config: AgentConfig, resume: bool,
     progress: bool,
 ) -> AgentResult:  # fmt: skip
-    """`config.restarts` PPO runs; the one the dream rates best becomes `out`'s controller."""
+    """`config.restarts` PPO runs; the one `config.choose` rates best becomes `out`'s
+    controller."""
+    members = world_members(model_dir)
+    if config.choose == "others" and len(members) < 2:
+        raise ConfigError(
+            f"{model_dir}: choose 'others' judges each restart in the other ensemble members' "
+            f"dreams, but it holds {len(members)} world model (train-wm --ensemble K, K >= 2)"
+        )
     if not resume and out.exists() and any(out.iterdir()):
         raise CheckpointError(f"{out}: exists and is not empty; pick another --out or --resume")
     results = []
@@ -559,9 +589,21 @@ def _train_restarts(
         again = resume and (run / savedmodel.LAST / savedmodel.META).is_file()
         if not again and run.exists():
             shutil.rmtree(run)  # killed before its first checkpoint: start it again
-        sub = replace(config, seed=config.seed + k, restarts=1)
+        member = k % len(members) if config.choose == "others" else config.member
+        sub = replace(config, seed=config.seed + k, restarts=1, choose="own", member=member)
         results.append(train_agent(model_dir, data, run, sub, resume=again, progress=progress))
-    pick = max(range(len(results)), key=lambda i: results[i].evals[-1]["dream_reward"])
+    runs = [{"seed": config.seed + i, **r.evals[-1]} for i, r in enumerate(results)]
+    if config.choose == "others":
+        owners = [k % len(members) for k in range(config.restarts)]
+        judged = judge_in_other_dreams([r.directory for r in results], owners, members, data,
+                                       config)  # fmt: skip
+        for row, owner, returns in zip(runs, owners, judged, strict=True):
+            row |= {"member": owner, "others_returns": returns,
+                    "others_return": float(np.mean(returns))}  # fmt: skip
+        key = "others_return"
+    else:
+        key = "dream_reward"
+    pick = max(range(len(runs)), key=lambda i: runs[i][key])
     won = results[pick]
     for entry in sorted(won.directory.iterdir()):  # each replaced whole, atomically
         if entry.is_dir():
@@ -570,11 +612,40 @@ def _train_restarts(
         else:
             with savedmodel.atomic_file(out / entry.name) as tmp:
                 shutil.copy2(entry, tmp)
-    runs = [{"seed": config.seed + i, "chosen": i == pick, **r.evals[-1]}
-            for i, r in enumerate(results)]  # fmt: skip
-    savedmodel.write_json_atomic(out / "restarts.json", {"select": "dream_reward", "runs": runs})
+    for i, row in enumerate(runs):
+        row["chosen"] = i == pick
+    savedmodel.write_json_atomic(out / "restarts.json", {"select": key, "runs": runs})
     seconds = sum(r.seconds for r in results)
     return AgentResult(out, won.episodes, won.timesteps, seconds, won.timing, won.evals)
+
+
+def judge_in_other_dreams(
+    runs: list[Path], owners: list[int], members: list[Path], data: str | Path,
+    config: AgentConfig,
+) -> list[list[float]]:  # fmt: skip
+    """Each run's `best/` policy in the dreams of every ensemble member but its own (`owners`):
+    the mean discounted return of `config.choose_dreams` dreams per member, primed on the
+    same training fillings and driven by the runtime's rules (`dream.drive.run_in_dream`)."""
+    from dreamfill.dream.core import Dreamer, load_world
+    from dreamfill.dream.drive import discounted_return, run_in_dream
+    from dreamfill.dream.priming import build_priming_set
+
+    controllers = [load_wm_controller(run / savedmodel.BEST, config.device) for run in runs]
+    ticks = controllers[0].entry.ticks if config.shared_start else 0
+    returns: list[list[float]] = [[] for _ in runs]
+    for j, member in enumerate(members):
+        if all(owner == j for owner in owners):
+            continue
+        worlds, norm, name = load_world(member, device=config.device)
+        dreamer = Dreamer(worlds, norm, build_priming_set(data, norm, ticks=ticks),
+                          config.kappa, name)  # fmt: skip
+        rng = np.random.default_rng([config.seed, 0xC4])
+        fills = rng.integers(len(dreamer.priming), size=config.choose_dreams)
+        for i, controller in enumerate(controllers):
+            if owners[i] != j:
+                run = run_in_dream(controller, dreamer, fills, config.seed)
+                returns[i].append(float(discounted_return(run, config.w1).mean()))
+    return returns
 
 
 def train_agent(
@@ -596,8 +667,16 @@ def train_agent(
     t_start = time.perf_counter()
     out = Path(out)
     last_dir, best_dir = out / savedmodel.LAST, out / savedmodel.BEST
-    if config.episodes < 1 or config.n_envs < 1 or config.eval_every < 1 or config.restarts < 1:
-        raise ConfigError("episodes, n_envs, eval_every and restarts must be positive integers")
+    if min(config.episodes, config.n_envs, config.eval_every, config.restarts,
+           config.choose_dreams) < 1:  # fmt: skip
+        raise ConfigError(
+            "episodes, n_envs, eval_every, restarts and choose_dreams must be positive integers"
+        )
+    if config.choose not in CHOICES or (config.choose == "others" and config.restarts < 2):
+        raise ConfigError(
+            f"choose must be one of {CHOICES} ('others' with restarts >= 2), got "
+            f"{config.choose!r} with restarts {config.restarts}"
+        )
     if config.restarts > 1:
         return _train_restarts(model_dir, data, out, config, resume, progress)
     if resume and (out / RESTARTS).is_dir():
@@ -627,10 +706,16 @@ def train_agent(
         config = replace(AgentConfig(**saved), episodes=config.episodes)
     elif out.exists() and any(out.iterdir()):
         raise CheckpointError(f"{out}: exists and is not empty; pick another --out or --resume")
-    # An ensemble directory: member 0 runs beside the policy (and is saved with it); the dreams
-    # follow member 0 and the others supply the disagreement of the guard.
-    dream_model = Path(model_dir)
-    world_dir = resolve_checkpoint(model_dir)
+    # An ensemble directory: `member` runs beside the policy (and is saved with it); the dreams
+    # follow it and, with a guard, the others supply the disagreement.
+    members = world_members(model_dir)
+    if not 0 <= config.member < len(members):
+        raise ConfigError(
+            f"member {config.member!r}: {model_dir} has {len(members)} world model(s)"
+        )
+    world_dir = resolve_checkpoint(members[config.member])
+    guarded = config.guard != "none"
+    dream_model, follow = (Path(model_dir), config.member) if guarded else (world_dir, 0)
     fills, source = load_fills(data)
     entry = (
         EntryProgram.from_dict(savedmodel.read_json(last_dir / ENTRY))
@@ -659,16 +744,16 @@ def train_agent(
     prime_ticks = entry.ticks if config.shared_start else 0
     env = TimedEnv(BatchedDreamEnv(config.n_envs, dream_model, fills, config.kappa, config.w1,
                                    seed=dream_seed, time_limit=config.time_limit,
-                                   device=config.device, prime_ticks=prime_ticks, member=0,
+                                   device=config.device, prime_ticks=prime_ticks, member=follow,
                                    **config.dream_guard()))  # fmt: skip
-    if config.guard != "none" and env.venv.dreamer.n_members < 2:
+    if guarded and env.venv.dreamer.n_members < 2:
         raise ConfigError(
             f"{dream_model}: guard {config.guard!r} needs an ensemble (train-wm --ensemble K)"
         )
     eval_env = BatchedDreamEnv(config.eval_dreams, dream_model, fills, config.kappa, config.w1,
                                seed=config.seed + 1, time_limit=config.time_limit,
                                device=config.device, prime_ticks=prime_ticks,
-                               member=0)  # fmt: skip
+                               member=follow)  # fmt: skip
     command = median_command(fills, entry.ticks) if config.init_command == "operator" else None
     ppo = _make_ppo(env, config, out / "tensorboard", command)
     world = load_checkpoint(world_dir, map_location=config.device)

@@ -69,8 +69,16 @@ def register(app: typer.Typer) -> None:
         ] = "dream",
         seed: Annotated[int, typer.Option(help="seed")] = 0,
         restarts: Annotated[
-            int, typer.Option(help="PPO runs from seeds seed…; the dream's best is kept")
+            int, typer.Option(help="PPO runs from seeds seed…; --choose's best is kept")
         ] = 1,
+        choose: Annotated[
+            str,
+            typer.Option(help="restarts judged in their own dream (own) or, restart k beside "
+                              "ensemble member k, in the other members' dreams (others)"),
+        ] = "own",
+        member: Annotated[
+            int, typer.Option(help="ensemble member the dreams follow and the policy runs beside")
+        ] = 0,
         device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
         resume: Annotated[bool, typer.Option(help="continue the run in --out from last/")] = False,
     ) -> None:
@@ -83,7 +91,7 @@ def register(app: typer.Typer) -> None:
                              device=device, guard=guard, guard_lambda=guard_lambda,
                              guard_threshold=guard_threshold, shared_start=shared_start,
                              init_command=init_command, select=select,
-                             restarts=restarts)  # fmt: skip
+                             restarts=restarts, choose=choose, member=member)  # fmt: skip
         r = train_agent(model, data, out, config, resume=resume)
         t = r.timing
         last = r.evals[-1] if r.evals else {}

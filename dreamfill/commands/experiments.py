@@ -99,7 +99,9 @@ def register(app: typer.Typer) -> None:
     def pipeline_cmd(
         out: Annotated[Path, typer.Option(help="run directory (the fixed layout)")],
         preset: Annotated[str, typer.Option(help="quick, paper or tiny")] = "quick",
-        jobs: Annotated[int, typer.Option(help="worksite sessions run at once (0: auto)")] = 0,
+        jobs: Annotated[
+            int, typer.Option(help="worksite sessions and world-model members at once (0: auto)")
+        ] = 0,
     ) -> None:
         """Every stage from the worksite recordings to report.md and results.json; a rerun
         skips the stages whose outputs exist for the same inputs and config."""

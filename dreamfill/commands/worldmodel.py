@@ -59,6 +59,9 @@ def register(app: typer.Typer) -> None:
         bootstrap: bool = typer.Option(
             None, "--bootstrap/--no-bootstrap", help="each member on a bootstrap resample"
         ),
+        jobs: int = typer.Option(
+            1, help="ensemble members trained at once, in processes sharing the torch threads"
+        ),
         filter_: bool = typer.Option(
             None,
             "--filter/--no-filter",
@@ -131,7 +134,8 @@ def register(app: typer.Typer) -> None:
             extra={"preset": preset_name},
         )
         if ensemble:
-            results = train_ensemble(fills, model_cfg, train_cfg, out, ensemble, **common)
+            results = train_ensemble(fills, model_cfg, train_cfg, out, ensemble, jobs=jobs,
+                                     **common)  # fmt: skip
             result = results[-1]
         else:
             result = train(fills, model_cfg, train_cfg, out, **common)

@@ -7,7 +7,8 @@ first (as the runtime's entry program lets it read them; a controller's own stat
 commands it would have sent, the dream the recorded ones), then the runtime's loading rules
 apply — the rest of its entry program, then its command held for `hold` ticks — until x̂
 reaches the exit tilt angle (filled), makes no progress for 2 s (stuck, the cycle's rule on
-x̂) or reaches the 22.5 s limit (truncated).
+x̂) or reaches the 22.5 s limit (truncated). With an ensemble world model, dream i follows
+member i mod K (every member dreams, the controllers' own world models among them).
 `compare` puts dream and field side by side: the rank correlation (Spearman) of the
 controllers' mean mass, loading time and reward in the two.
 """
@@ -19,11 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dreamfill.controller import select_rows
+from dreamfill.dream.drive import run_in_dream
 from dreamfill.errors import UserError
 from dreamfill.experiments.fieldtest import MODEL_CONTROLLERS, OPERATOR, load_controllers
 from dreamfill.savedmodel import write_json_atomic
-from dreamfill.signals import ACT_HIGH, ACT_LOW, DT
 from dreamfill.table1 import TABLE1
 
 
@@ -57,60 +57,6 @@ def pick_data(data: list[Path], material: str) -> Path:
     raise UserError(
         f"no fillings of material {material!r} in {[str(p) for p in data]} to prime the dream on"
     )
-
-
-def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int) -> dict:
-    """One controller on the dreams primed on `fills`: mass [kg], time [s], filled, per dream."""
-    import torch
-
-    from dreamfill.dream.core import K_MAX
-
-    n = len(fills)
-    gen = torch.Generator(device=dreamer.device).manual_seed(seed)
-    dream = dreamer.start(fills, dreamer.noise(1, n, gen))
-    norm = dreamer.normalizer
-    carry = controller.initial(n)
-    lengths = dreamer.priming.lengths[fills]
-    primed = dreamer.priming.inputs[torch.from_numpy(fills)]
-    for t in range(int(lengths.max())):  # the controller reads the priming samples
-        obs = norm.decode_obs(primed[:, t, :6]).cpu().numpy().astype(np.float32)
-        new, _ = controller.act(carry, obs)
-        carry = select_rows(t < lengths, new, carry)
-    # The runtime's loading rules (`controller.run_tick`), the tick counted from the first
-    # sample of the filling: the entry program until its end, then the controller's command,
-    # changed every `hold` ticks from the hand-over.
-    entry = getattr(controller, "entry", None)
-    n_entry = entry.ticks if entry is not None else 0
-    hold = max(int(getattr(controller, "hold", 1)), 1)
-    k = lengths.astype(np.int64).copy()
-    held = np.zeros((n, 3), dtype=np.float32)
-    done = np.zeros(n, dtype=bool)
-    filled = np.zeros(n, dtype=bool)
-    # A dream's figures are taken when it ends: the others go on stepping (and so would it).
-    mass = np.zeros(n)
-    steps = np.zeros(n, dtype=np.int64)
-    for _ in range(K_MAX):
-        obs = norm.decode_obs(dream.x).cpu().numpy().astype(np.float32)
-        carry, action = controller.act(carry, obs)
-        action = np.asarray(action.detach().cpu() if hasattr(action, "detach") else action)
-        change = (k >= n_entry) & ((k - n_entry) % hold == 0)
-        held[change] = np.clip(np.nan_to_num(action[change]), ACT_LOW, ACT_HIGH)
-        command = held.copy()
-        in_entry = k < n_entry
-        if in_entry.any():
-            command[in_entry] = entry.commands[k[in_entry]]
-        dream, exited, stuck, limited = dreamer.act(
-            dream, torch.from_numpy(command).to(dreamer.device), dreamer.noise(1, n, gen), 1
-        )
-        ended = (exited | stuck | limited).cpu().numpy() & ~done
-        filled |= exited.cpu().numpy() & ended
-        mass[ended] = dreamer.mass_kg(dream)[ended]
-        steps[ended] = dream.k.cpu().numpy()[ended]
-        done |= ended
-        k += 1
-        if done.all():
-            break
-    return {"mass": mass, "time": steps.astype(np.float64) * DT, "filled": filled}
 
 
 def summarize(run: dict, w1: float = TABLE1.w1) -> dict:
@@ -149,12 +95,14 @@ def dream_test(config: DreamTestConfig, models: Path, data: list[Path], out: Pat
     dreamer = Dreamer(worlds, norm, priming, config.kappa, name)
     rng = np.random.default_rng([config.seed, 0xD7])
     fills = rng.integers(len(priming), size=config.dreams)
+    members = np.arange(config.dreams) % dreamer.n_members  # an ensemble's members in turn
     results = {}
     for cname, ctrl in tqdm(ctrls.items(), desc=f"dream test {config.material}",
                             unit="controller", disable=not progress):  # fmt: skip
-        results[cname] = summarize(run_in_dream(ctrl, dreamer, fills, config.seed))
+        results[cname] = summarize(run_in_dream(ctrl, dreamer, fills, config.seed, members))
     doc = {"config": config.__dict__ | {"controllers": list(config.controllers)},
-           "world_model": str(world_dir), "priming": str(source),
+           "world_model": str(world_dir), "members": dreamer.n_members,
+           "priming": str(source),
            "priming_fill_ids": priming.fill_ids[fills].tolist(),
            "controllers": results}  # fmt: skip
     out = Path(out)

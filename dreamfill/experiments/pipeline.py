@@ -72,15 +72,21 @@ def world_model_configs(preset: PipelinePreset):
     return model_cfg, train_cfg
 
 
-def _world_model(preset: PipelinePreset, data: list[Path], out: Path, resume: bool) -> None:
+def _world_model(preset: PipelinePreset, data: list[Path], out: Path, resume: bool,
+                 jobs: int = 1) -> None:  # fmt: skip
     from dreamfill.logs.fills import read_fills
     from dreamfill.worldmodel.presets import preset_toml
-    from dreamfill.worldmodel.train import combine_fills, train
+    from dreamfill.worldmodel.train import combine_fills, train, train_ensemble
 
     model_cfg, train_cfg = world_model_configs(preset)
     fills = combine_fills([read_fills(p) for p in data])
-    train(fills, model_cfg, train_cfg, out, resume=resume, source=" + ".join(map(str, data)),
-          extra={"preset": str(preset.world_model)})  # fmt: skip
+    kwargs = {"resume": resume, "source": " + ".join(map(str, data)),
+              "extra": {"preset": str(preset.world_model)}}  # fmt: skip
+    if preset.world_model_members > 1:
+        train_ensemble(fills, model_cfg, train_cfg, out, preset.world_model_members, jobs=jobs,
+                       **kwargs)  # fmt: skip
+    else:
+        train(fills, model_cfg, train_cfg, out, **kwargs)
     (out / "preset.toml").write_text(preset_toml(model_cfg, train_cfg))
 
 
@@ -148,6 +154,9 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
     wm, agent, il, il_rl = (models / n for n in ("world_model", "wm_controller", "baseline",
                                                   "baseline_rl"))  # fmt: skip
     side = lambda p: p.with_suffix(".json")  # noqa: E731
+    # The key of one world model stays what it was before ensembles (its stamp stays valid).
+    k = preset.world_model_members
+    members = {"members": k} if k > 1 else {}
 
     def on_field(config):
         """The key of a stage that runs the field holds the field's version: a new field
@@ -167,9 +176,9 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
                             for c, p in zip(preset.explore, explore, strict=True)])]
           if explore else []),
         Stage("world_model", {"preset": preset.world_model, "model": model_cfg,
-                              "train": train_cfg}, [fills, *explore], [wm],
-              lambda resume: _world_model(preset, [fills, *explore], wm, resume),
-              checkpoint=wm / "last" / "meta.json"),
+                              "train": train_cfg, **members}, [fills, *explore], [wm],
+              lambda resume: _world_model(preset, [fills, *explore], wm, resume, jobs),
+              checkpoint=wm / ("ensemble.json" if members else "last/meta.json")),
         Stage("eval_wm", EvalConfig(), [wm, val], [out / "eval_wm"],
               lambda _: _eval_wm(wm, val, out / "eval_wm")),
         Stage("wm_controller", on_field(preset.agent), [wm, fills], [agent],

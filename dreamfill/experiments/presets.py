@@ -13,7 +13,7 @@ PPO in the dream). Change those fields to change what `dreamfill pipeline --pres
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from dreamfill.agents.baseline import ILConfig
 from dreamfill.agents.finetune import FinetuneConfig
@@ -42,6 +42,10 @@ class PipelinePreset:
     """World-model preset (`quick`, `paper`, `dreamfill`, `dream`) or a TOML preset file."""
     world_model_epochs: int | None = None
     """Override of the preset's max_epochs (None: the preset's)."""
+    world_model_members: int = 1
+    """World models trained (`train-wm --ensemble K`: seeds seed … seed + K − 1, one split);
+    with K ≥ 2, `DIR/models/world_model/` is the ensemble directory and `agent.choose =
+    "others"` judges each PPO restart in the other members' dreams."""
     agent: AgentConfig = field(default_factory=AgentConfig)
     """PPO in the dream (train-agent)."""
     validation: FillsConfig = FillsConfig(machine="validation", operator="op-v",
@@ -74,6 +78,12 @@ class PipelinePreset:
             raise ConfigError(f"preset {self.name}: expected at least one field-test material")
         if self.trials < 1 or self.dreams < 1:
             raise ConfigError(f"preset {self.name}: trials and dreams must be positive")
+        if self.world_model_members < 1:
+            raise ConfigError(f"preset {self.name}: world_model_members must be >= 1")
+        if self.agent.choose == "others" and self.world_model_members < 2:
+            raise ConfigError(
+                f"preset {self.name}: agent.choose 'others' needs world_model_members >= 2"
+            )
         materials = [c.material for c in self.explore]
         if len(set(materials)) != len(materials):
             raise ConfigError(
@@ -90,8 +100,10 @@ TINY = PipelinePreset(
                          site="explore", explore=1.0, dither=0.3),),  # fmt: skip
     world_model="dream",
     world_model_epochs=1,
+    world_model_members=2,
     agent=AgentConfig(episodes=16, n_envs=4, n_steps=32, eval_every=16, eval_dreams=4,
-                      field_fillings=1),  # fmt: skip
+                      field_fillings=1, restarts=2, choose="others",
+                      choose_dreams=4),  # fmt: skip
     validation=FillsConfig(machine="validation", operator="op-v", material=TEST_MATERIAL, n=4,
                            faces=2),  # fmt: skip
     imitation=FillsConfig(machine="L576", operator="op-a", material="blasted-rock-0-200", n=4,
@@ -111,7 +123,8 @@ QUICK = PipelinePreset(
     # The recipe: the world model's data and preset, and PPO's settings.
     explore=explore_sets(),
     world_model="dream",
-    agent=AGENT_PRESETS["quick"],
+    world_model_members=3,
+    agent=replace(AGENT_PRESETS["quick"], choose="others"),
 )
 """`make demo`: ~1 000 recorded fillings and 600 of exploring operators with dithered
 commands, the 64-unit residual world model (`dream`), PPO (Table 1) for 3 000 dream episodes

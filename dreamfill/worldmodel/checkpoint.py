@@ -44,9 +44,7 @@ KIND = "world_model"
 WEIGHTS = "weights.pt"
 NORMALIZER = "normalizer.json"
 TRAINING_STATE = "training_state.pt"
-ENSEMBLE = "ensemble.json"
-"""In an ensemble directory (`train-wm --ensemble K`): the members' run directories, in order
-({"members": ["member-0", …], …}). Each member is an ordinary training run directory."""
+ENSEMBLE = savedmodel.ENSEMBLE
 
 
 class Checkpoint(NamedTuple):
@@ -124,6 +122,13 @@ def ensemble_members(directory: str | Path) -> list[Path]:
     return [directory / m for m in members]
 
 
+def world_members(directory: str | Path) -> list[Path]:
+    """The member directories of an ensemble directory; `[directory]` for one world model."""
+    if (Path(directory) / ENSEMBLE).is_file():
+        return ensemble_members(directory)
+    return [Path(directory)]
+
+
 def load_ensemble(
     directory: str | Path, map_location: str | torch.device = "cpu"
 ) -> list[Checkpoint]:
@@ -132,10 +137,7 @@ def load_ensemble(
     Members must share the normalisation (they are trained on the same split), or dreams
     primed once could not feed them all: a CheckpointError names the member that differs.
     """
-    directory = Path(directory)
-    if not (directory / ENSEMBLE).is_file():
-        return [load_checkpoint(directory, map_location)]
-    ckpts = [load_checkpoint(m, map_location) for m in ensemble_members(directory)]
+    ckpts = [load_checkpoint(m, map_location) for m in world_members(directory)]
     for ckpt in ckpts[1:]:
         if ckpt.normalizer != ckpts[0].normalizer:
             raise CheckpointError(

@@ -795,6 +795,7 @@ def train_ensemble(
     resume: bool = False,
     log=print,
     extra: dict | None = None,
+    jobs: int = 1,
     **kwargs,
 ) -> list[TrainResult]:
     """Train `members` world models into one ensemble directory `out`.
@@ -803,9 +804,11 @@ def train_ensemble(
     checkpoint errors) with seed `config.seed + k`; all share the split (and so the
     normaliser) of `config.seed`. With `config.bootstrap` each trains on its own bootstrap
     resample. `out/ensemble.json` lists the members; `resume` continues every member where it
-    stopped (finished ones return at once). Members are trained one after another:
-    PyTorch's fused LSTM per member is faster on CPU than one batched module stepped in
-    Python (see the ensemble benchmark in the README).
+    stopped (finished ones return at once). Members are trained one after another, or `jobs`
+    at a time in processes that share this process's torch threads (each member's numbers
+    are those of a lone run with that many threads): PyTorch's fused LSTM per member is
+    faster on CPU than one batched module stepped in Python (see the ensemble benchmark in
+    the README), and a 64-unit LSTM does not keep two cores busy.
     """
     import json
 
@@ -842,26 +845,46 @@ def train_ensemble(
         tmp.write_text(json.dumps(doc, indent=2) + "\n")
         tmp.replace(index)
     split_seed = config.split_seed_used
-    results = []
+    runs = []
     for k, name in enumerate(names):
         member_cfg = dataclasses.replace(config, seed=config.seed + k, split_seed=split_seed)
-        member_dir = out / name
-        log(f"ensemble member {k + 1}/{members} (seed {member_cfg.seed}) → {member_dir}")
-        again = resume and (member_dir / LAST).exists()
-        result = train(
-            fills,
-            model_config,
-            member_cfg,
-            member_dir,
-            resume=again,
-            log=log,
-            extra={**(extra or {}), "ensemble_member": k},
-            **kwargs,
-        )
-        results.append(result)
-        if not result.finished:  # stopped by max_batches: resume continues here
-            break
-    return results
+        again = resume and (out / name / LAST).exists()
+        member_kwargs = {"resume": again, "extra": {**(extra or {}), "ensemble_member": k},
+                         **kwargs}  # fmt: skip
+        runs.append((member_cfg, out / name, member_kwargs))
+    jobs = max(1, min(jobs, members))
+    if jobs == 1:
+        results = []
+        for k, (member_cfg, member_dir, member_kwargs) in enumerate(runs):
+            log(f"ensemble member {k + 1}/{members} (seed {member_cfg.seed}) → {member_dir}")
+            result = train(fills, model_config, member_cfg, member_dir, log=log,
+                           **member_kwargs)  # fmt: skip
+            results.append(result)
+            if not result.finished:  # stopped by max_batches: resume continues here
+                break
+        return results
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    threads = max(1, torch.get_num_threads() // jobs)
+    log(f"ensemble: {members} members, {jobs} at a time, {threads} torch thread(s) each")
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+        futures = [
+            pool.submit(_train_member, threads, fills, model_config, member_cfg, member_dir,
+                        {**member_kwargs, "progress": False})  # fmt: skip
+            for member_cfg, member_dir, member_kwargs in runs
+        ]
+        return [f.result() for f in futures]
+
+
+def _train_member(threads: int, fills, model_config, config, out: Path, kwargs: dict):
+    """One ensemble member in a worker process (`train_ensemble(jobs > 1)`), its lines
+    prefixed with its directory's name."""
+    torch.set_num_threads(threads)
+    prefix = f"{out.name}: "
+    return train(fills, model_config, config, out, log=lambda line: print(prefix + line,
+                                                                          flush=True), **kwargs)
 
 
 def _restore(handlers: dict) -> None:
