@@ -294,6 +294,22 @@ def test_restarts_chosen_in_the_other_members_dreams(data, ensemble):
                     progress=False)  # fmt: skip
 
 
+def test_select_by_the_other_members_dreams(data, ensemble):
+    """select = others: every evaluation (the policy before PPO included) scores the policy in
+    the other member's dream; best/ is the highest. One world model is refused."""
+    root, path, _ = data
+    out = root / "agent-select-others"
+    config = AgentConfig(episodes=4, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
+                         field_fillings=0, select="others", choose_dreams=3)  # fmt: skip
+    train_agent(ensemble, path, out, config, progress=False)
+    evals = pl.read_csv(out / "eval.csv")
+    assert evals["episodes"].to_list() == [0, 2, 4]
+    best = json.loads((out / "best" / "meta.json").read_text())
+    assert best["eval"]["others_return"] == evals["others_return"].max()
+    with pytest.raises(ConfigError, match="select 'others'"):
+        train_agent(root / "wm", path, root / "select-others-single", config, progress=False)
+
+
 def test_member_picks_the_world_model_the_policy_runs_beside(data, ensemble):
     root, path, _ = data
     out = root / "agent-member"

@@ -37,6 +37,7 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
     for r in ft.values():
         assert r["trials"] == TINY.trials and 0 <= r["successes"] <= r["trials"]
         assert 0 < r["mass_mean"] < 20_000 and r["time_mean"] >= 0
+        assert 0 <= r["return_mean"] <= r["successes"] / r["trials"]
     assert saved["world_model"]["mass_mape"] > 0
     assert TINY.explore  # the exploring operators' stage runs too
     for k in range(TINY.world_model_members):  # an ensemble, as quick's
@@ -226,6 +227,14 @@ def test_a_new_field_version_makes_the_field_stages_stale(tmp_path, monkeypatch)
     on_field = {"worksite", "validation", "imitation", "explore", "wm_controller",
                 "baseline_rl"}
     assert on_field | {f"field_test_{m}" for m in TINY.materials} == changed
+
+
+def test_field_return_is_eq14_discounted_per_agent_step():
+    from dreamfill.experiments.report import field_return
+
+    r = {"mass": [12_000.0, 5_000.0, 9_000.0], "time": [2.25, 4.5, 1.0],
+         "success": [True, True, False]}  # fmt: skip
+    assert field_return(r) == pytest.approx((0.99**10 + 0.5 * 0.99**20 + 0.0) / 3)
 
 
 def test_choosing_in_other_members_dreams_needs_an_ensemble():

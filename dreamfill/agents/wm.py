@@ -150,10 +150,12 @@ class AgentConfig:
     guard_threshold: float = 0.5
     """Disagreement (normalised units) above which the `terminate` guard halts a dream."""
     select: str = "dream"
-    """Which evaluation picks `best/`: `dream` (the highest dream reward, the paper's way) or
+    """Which evaluation picks `best/`: `dream` (the highest dream reward, the paper's way),
     `field` (the highest field reward on the training materials, the policy before PPO
     included: where the dream overrates what PPO found, the machine's own test decides;
-    never the test pile)."""
+    never the test pile) or `others` (the highest discounted return in the other ensemble
+    members' dreams, `OtherDreams`, the policy before PPO included: a held-out dream, as a
+    held-out set stops a fit early)."""
     seed: int = 0
     """Seed of PPO, the dreams and the field evaluation."""
     restarts: int = 1
@@ -567,6 +569,8 @@ RESTARTS = "restarts"
 
 
 CHOICES = ("own", "others")
+SELECT_KEYS = {"dream": "dream_reward", "field": "field_reward", "others": "others_return"}
+"""`AgentConfig.select` → the evaluation column that picks `best/`."""
 
 
 def _train_restarts(
@@ -619,33 +623,48 @@ def _train_restarts(
     return AgentResult(out, won.episodes, won.timesteps, seconds, won.timing, won.evals)
 
 
+class OtherDreams:
+    """The judges of `choose = others` and `select = others`: every ensemble member's dream,
+    primed on the same `dreams` training fillings (drawn from `seed`), each policy driven by
+    the runtime's rules with its own world model reading the dream (`dream.drive`)."""
+
+    def __init__(self, members: list[Path], data: str | Path, config: AgentConfig,
+                 ticks: int) -> None:  # fmt: skip
+        from dreamfill.dream.core import Dreamer, load_world
+        from dreamfill.dream.priming import build_priming_set
+
+        self.config = config
+        self.dreamers, self.fills = [], []
+        for member in members:
+            worlds, norm, name = load_world(member, device=config.device)
+            dreamer = Dreamer(worlds, norm, build_priming_set(data, norm, ticks=ticks),
+                              config.kappa, name)  # fmt: skip
+            rng = np.random.default_rng([config.seed, 0xC4])
+            self.dreamers.append(dreamer)
+            self.fills.append(rng.integers(len(dreamer.priming), size=config.choose_dreams))
+
+    def returns(self, controller: Any, own: int) -> list[float]:
+        """The controller's mean discounted return in every member's dream but `own`'s."""
+        from dreamfill.dream.drive import discounted_return, run_in_dream
+
+        out = []
+        for j, (dreamer, fills) in enumerate(zip(self.dreamers, self.fills, strict=True)):
+            if j != own:
+                run = run_in_dream(controller, dreamer, fills, self.config.seed)
+                out.append(float(discounted_return(run, self.config.w1).mean()))
+        return out
+
+
 def judge_in_other_dreams(
     runs: list[Path], owners: list[int], members: list[Path], data: str | Path,
     config: AgentConfig,
 ) -> list[list[float]]:  # fmt: skip
     """Each run's `best/` policy in the dreams of every ensemble member but its own (`owners`):
-    the mean discounted return of `config.choose_dreams` dreams per member, primed on the
-    same training fillings and driven by the runtime's rules (`dream.drive.run_in_dream`)."""
-    from dreamfill.dream.core import Dreamer, load_world
-    from dreamfill.dream.drive import discounted_return, run_in_dream
-    from dreamfill.dream.priming import build_priming_set
-
+    the mean discounted return of `config.choose_dreams` dreams per member (`OtherDreams`)."""
     controllers = [load_wm_controller(run / savedmodel.BEST, config.device) for run in runs]
-    ticks = controllers[0].entry.ticks if config.shared_start else 0
-    returns: list[list[float]] = [[] for _ in runs]
-    for j, member in enumerate(members):
-        if all(owner == j for owner in owners):
-            continue
-        worlds, norm, name = load_world(member, device=config.device)
-        dreamer = Dreamer(worlds, norm, build_priming_set(data, norm, ticks=ticks),
-                          config.kappa, name)  # fmt: skip
-        rng = np.random.default_rng([config.seed, 0xC4])
-        fills = rng.integers(len(dreamer.priming), size=config.choose_dreams)
-        for i, controller in enumerate(controllers):
-            if owners[i] != j:
-                run = run_in_dream(controller, dreamer, fills, config.seed)
-                returns[i].append(float(discounted_return(run, config.w1).mean()))
-    return returns
+    judge = OtherDreams(members, data, config,
+                        controllers[0].entry.ticks if config.shared_start else 0)  # fmt: skip
+    return [judge.returns(c, owner) for c, owner in zip(controllers, owners, strict=True)]
 
 
 def train_agent(
@@ -688,11 +707,12 @@ def train_agent(
         raise ConfigError(
             f"init_command must be one of {INIT_COMMANDS}, got {config.init_command!r}"
         )
-    if config.select not in ("dream", "field") or (
+    if config.select not in SELECT_KEYS or (
         config.select == "field" and not config.field_fillings
     ):
         raise ConfigError(
-            f"select must be 'dream' or 'field' (with field_fillings > 0), got {config.select!r}"
+            f"select must be one of {tuple(SELECT_KEYS)} ('field' with field_fillings > 0), "
+            f"got {config.select!r}"
         )
     if config.guard not in GUARD_NAMES:
         raise ConfigError(f"guard must be one of {GUARD_NAMES}, got {config.guard!r}")
@@ -768,7 +788,15 @@ def train_agent(
         ppo.num_timesteps = int(state["timesteps"])
     curves = _read_csv(out / "curves.csv") if resume else []
     evals = _read_csv(out / "eval.csv") if resume else []
-    best_key = f"{config.select}_reward"
+    best_key = SELECT_KEYS[config.select]
+    judge = None
+    if config.select == "others":
+        if len(members) < 2:
+            raise ConfigError(
+                f"{model_dir}: select 'others' judges the policy in the other ensemble members' "
+                "dreams, but it holds one world model (train-wm --ensemble K, K >= 2)"
+            )
+        judge = OtherDreams(members, data, config, prime_ticks)
     best_reward = max((e.get(best_key, -np.inf) for e in evals), default=-np.inf)
     data_print = {"source": source, **fingerprint(fills)}
 
@@ -787,9 +815,11 @@ def train_agent(
         row = {"episodes": float(done_eps), "timesteps": float(ppo.num_timesteps)}
         dream = evaluate_in_dream(ppo, eval_env, config.eval_dreams, config.seed + 1)
         row |= {f"dream_{k}": v for k, v in dream.items()}
+        ctrl = WMController(world.model, world.normalizer, actor_from_policy(ppo.policy),
+                            entry, config.device)  # fmt: skip
+        if judge is not None:
+            row["others_return"] = float(np.mean(judge.returns(ctrl, config.member)))
         if config.field_fillings and materials:
-            ctrl = WMController(world.model, world.normalizer, actor_from_policy(ppo.policy),
-                                entry, config.device)  # fmt: skip
             seed = config.seed + 104_729 + len(evals)
             field = evaluate_in_field(ctrl, config, materials, seed, config.w1)
             row |= {f"field_{k}": v for k, v in field.items()}
@@ -851,7 +881,7 @@ def train_agent(
                     return False
             return True
 
-    if config.select == "field" and not evals:
+    if config.select != "dream" and not evals:
         evaluate()  # the imitated policy before PPO: a candidate like every later one
     if done_eps < config.episodes:
         timer._mark = time.perf_counter()

@@ -65,7 +65,9 @@ def register(app: typer.Typer) -> None:
             typer.Option(help="initial actor: imitate (the recorded commands), operator, zero"),
         ] = "imitate",
         select: Annotated[
-            str, typer.Option(help="best/ by the dream's reward or the field's (training piles)")
+            str,
+            typer.Option(help="best/ by the dream's reward, the field's (training piles) or "
+                              "the return in the other ensemble members' dreams (others)"),
         ] = "dream",
         seed: Annotated[int, typer.Option(help="seed")] = 0,
         restarts: Annotated[

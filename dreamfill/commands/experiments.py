@@ -71,6 +71,11 @@ def register(app: typer.Typer) -> None:
         field: Annotated[
             Path, typer.Option(help="a field test's results.json to compare with")
         ] = None,
+        world_model: Annotated[
+            Path,
+            typer.Option(help="world model to dream in (default: --models' world_model; an "
+                              "ensemble's member-k directory dreams in that member alone)"),
+        ] = None,
     ) -> None:
         """The controllers inside the dream, primed on one pile; with --field, the rank
         agreement of dream and field."""
@@ -81,7 +86,7 @@ def register(app: typer.Typer) -> None:
         config = DreamTestConfig(controllers=_names(controllers), material=material,
                                  dreams=dreams, kappa=kappa, operator=operator,
                                  seed=seed)  # fmt: skip
-        doc = dream_test(config, models, data, out)
+        doc = dream_test(config, models, data, out, world_model=world_model)
         for name, r in doc["controllers"].items():
             typer.echo(
                 f"{name:>14}: dream mass {r['mass_mean']:6.0f} kg, time {r['time_mean']:5.2f} s, "

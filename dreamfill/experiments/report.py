@@ -75,6 +75,18 @@ def checks(ft: dict) -> dict:
     return out
 
 
+def field_return(r: dict) -> float:
+    """A controller's mean field return under PPO's objective: Eq. 14's reward discounted by
+    γ per 225 ms of loading time (`dream.drive.discounted_return`)."""
+    import numpy as np
+
+    from dreamfill.dream.drive import discounted_return
+
+    run = {"mass": np.asarray(r["mass"]), "time": np.asarray(r["time"]),
+           "filled": np.asarray(r["success"])}  # fmt: skip
+    return float(discounted_return(run).mean())
+
+
 def collect(preset, out: Path, runs, total_seconds: float) -> dict:
     """results.json: field and dream tests, world model, agent, checks, timings per stage."""
     field, dream, rank, priming_sources = {}, {}, {}, {}
@@ -82,7 +94,8 @@ def collect(preset, out: Path, runs, total_seconds: float) -> dict:
         f = _read_json(out / "field_test" / m / "results.json")
         d = _read_json(out / "dream_test" / m / "results.json")
         if f:
-            field[m] = f["controllers"]
+            field[m] = {n: {**r, "return_mean": field_return(r)}
+                        for n, r in f["controllers"].items()}  # fmt: skip
         if d:
             dream[m] = d["controllers"]
         if f and d:
@@ -172,13 +185,17 @@ def write_report(results: dict, path: Path) -> None:
     for m, table in results["field_test"].items():
         lines += [f"## Field test: {m}", "",
                   "| controller | mass [kg] | loading time [s] | successes | "
-                  "smoothness u_tilt / u_lift / u_throttle [per tick] |", "|---|---|---|---|---|"]
+                  "smoothness u_tilt / u_lift / u_throttle [per tick] | return (γ per 225 ms) |",
+                  "|---|---|---|---|---|---|"]  # fmt: skip
         for name, r in table.items():
             s = r["smoothness"]
             lines.append(
                 f"| {name} | {r['mass_mean']:.0f} ± {r['mass_std']:.0f} | "
                 f"{r['time_mean']:.2f} ± {r['time_std']:.2f} | {r['successes']}/{r['trials']} | "
-                f"{s['u_tilt']:.4f} / {s['u_lift']:.4f} / {s['u_throttle']:.4f} |")
+                f"{s['u_tilt']:.4f} / {s['u_lift']:.4f} / {s['u_throttle']:.4f} | "
+                f"{_f(r.get('return_mean'), '{:.3f}')} |")
+        lines += ["", "The return is what PPO maximises: Eq. 14's min(m / w1, 1) for a filled "
+                  "bucket, discounted by γ = 0.99 per 225 ms of loading time."]  # fmt: skip
         lines += ["", f"![Fig. 14-like, {m}](field_test/{m}/fig14.png)",
                   f"![Fig. 15-like, {m}](field_test/{m}/fig15.png)", ""]  # fmt: skip
         dream = results["dream_test"].get(m)
