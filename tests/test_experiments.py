@@ -39,6 +39,11 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
         assert 0 < r["mass_mean"] < 20_000 and r["time_mean"] >= 0
         assert 0 <= r["return_mean"] <= r["successes"] / r["trials"]
     assert saved["world_model"]["mass_mape"] > 0
+    members = saved["world_model"]["members"]  # each member of the ensemble evaluated
+    assert [e["member"] for e in members] == [0, 1] and members[0]["mass_mape"] == pytest.approx(
+        saved["world_model"]["mass_mape"]
+    )
+    assert "ensemble members" in (out / "report.md").read_text()
     assert TINY.explore  # the exploring operators' stage runs too
     for k in range(TINY.world_model_members):  # an ensemble, as quick's
         wm_meta = json.loads((out / f"models/world_model/member-{k}/best/meta.json").read_text())

@@ -91,12 +91,13 @@ def _world_model(preset: PipelinePreset, data: list[Path], out: Path, resume: bo
 
 
 def _eval_wm(model: Path, data: Path, out: Path) -> None:
-    """eval-wm's horizons and mass MAPE (no counterfactual) on the validation set."""
+    """eval-wm's horizons and mass MAPE (no counterfactual) on the validation set; of an
+    ensemble, member 0's, with every member's mass MAPE and h = dream errors in `members`."""
     import polars as pl
     import torch
 
     from dreamfill.dataset import Sequences, filter_fills
-    from dreamfill.worldmodel.checkpoint import check_data_signals, load_checkpoint
+    from dreamfill.worldmodel.checkpoint import check_data_signals, load_checkpoint, world_members
     from dreamfill.worldmodel.evaluate import (
         WARMUP,
         EvalConfig,
@@ -106,18 +107,26 @@ def _eval_wm(model: Path, data: Path, out: Path) -> None:
         rollouts,
     )
 
-    ckpt = load_checkpoint(model)
-    fills, _ = filter_fills(check_data_signals(ckpt, data))
-    short = fills.group_by("fill_id").len().filter(pl.col("len") < WARMUP + 2)["fill_id"]
-    fills = fills.filter(~pl.col("fill_id").is_in(short.implode()))
-    seqs = Sequences(fills, ckpt.normalizer)
-    with torch.inference_mode():
-        result = rollouts(ckpt.model, seqs, EvalConfig())
-    m = metrics(seqs, result)
-    out.mkdir(parents=True, exist_ok=True)
-    plot_horizons(seqs, result, 0, out / "horizons.png")
-    plot_mass(m, out / "mass.png")
-    write_json_atomic(out / "metrics.json", m)
+    members = []
+    for k, member in enumerate(world_members(model)):
+        ckpt = load_checkpoint(member)
+        fills, _ = filter_fills(check_data_signals(ckpt, data))
+        short = fills.group_by("fill_id").len().filter(pl.col("len") < WARMUP + 2)["fill_id"]
+        fills = fills.filter(~pl.col("fill_id").is_in(short.implode()))
+        seqs = Sequences(fills, ckpt.normalizer)
+        with torch.inference_mode():
+            result = rollouts(ckpt.model, seqs, EvalConfig())
+        m = metrics(seqs, result)
+        members.append({"member": k, "mass_mape": m["mass"]["mape"],
+                        "mass_mape_hdream": m["mass"]["mape_hdream"],
+                        "rmse_rel_hdream": m["horizons"]["dream"]["rmse_rel"]})  # fmt: skip
+        if k == 0:  # the figures and metrics of the model a plain load reads
+            out.mkdir(parents=True, exist_ok=True)
+            plot_horizons(seqs, result, 0, out / "horizons.png")
+            plot_mass(m, out / "mass.png")
+            first = m
+    # An ensemble's members, each as it was evaluated alone (one recipe, K seeds).
+    write_json_atomic(out / "metrics.json", {**first, "members": members})
 
 
 def _field_test(preset, material, models, out):

@@ -121,6 +121,7 @@ def collect(preset, out: Path, runs, total_seconds: float) -> dict:
             "mass_mape": mass.get("mape"),
             "mass_mape_h_dream": mass.get("mape_hdream"),
             "mass_mape_training_mean": mass.get("mape_training_mean"),
+            "members": wm.get("members", []),
             "rmse_h1": (wm.get("horizons") or {}).get("1"),
         },
         "agent": {"evaluations": evals, "last": last, "convergence_episodes": convergence(evals)},
@@ -162,6 +163,11 @@ def write_report(results: dict, path: Path) -> None:
               f"{_f(wm['mass_mape'], '{:.2f} %')} ({_f(wm['mass_mape_h_dream'], '{:.2f} %')}); "
               f"predicting the training mean: {_f(wm['mass_mape_training_mean'], '{:.2f} %')} | "
               f"{PAPER['mass_mape']} |",
+              *([f"| the same for each of the {len(wm['members'])} ensemble members | "
+                 + "; ".join(f"{_f(e['mass_mape'], '{:.2f} %')} "
+                             f"({_f(e['mass_mape_hdream'], '{:.2f} %')})"
+                             for e in wm["members"]) + f" | {PAPER['mass_mape']} |"]
+                if len(wm.get("members", [])) > 1 else []),
               f"| PPO episodes to 95 % of the best dream reward (evaluated every "
               f"{results['config']['agent']['eval_every']}) | "
               f"{_f(agent['convergence_episodes'])} | {PAPER['convergence']} |"]  # fmt: skip
