@@ -200,7 +200,9 @@ AGENT_PRESETS: dict[str, AgentConfig] = {
     # within 10 %), from the median command it reached 7.2 t in 5.3 s (dream 7.3 t, 4.9 s).
     # Three restarts: on the pipeline's `dream` model three PPO seeds ended at 5.4, 7.5 and
     # 6.2 t in the field (2.7, 7.5 and 3.5 s; dream 6.6, 7.9 and 6.8 t): the dream's reward
-    # ranked them as the field does, so the dream alone picks the run.
+    # ranked them as the field does, so the dream alone picks the run. On field 2.2 the own
+    # dream ranked them against the field; the quick pipeline chooses with `choose = others`
+    # on a 3-member ensemble (experiments.presets.QUICK).
     "quick": AgentConfig(episodes=3000, eval_every=1000, field_fillings=6,
                          init_command="operator", restarts=3),  # fmt: skip
 }

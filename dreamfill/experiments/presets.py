@@ -127,9 +127,10 @@ QUICK = PipelinePreset(
     agent=replace(AGENT_PRESETS["quick"], choose="others"),
 )
 """`make demo`: ~1 000 recorded fillings and 600 of exploring operators with dithered
-commands, the 64-unit residual world model (`dream`), PPO (Table 1) for 3 000 dream episodes
-from the operators' median command, three seeds and the dream's best, 10 trials on three
-materials."""
+commands, the 64-unit residual world model (`dream`) as a 3-member ensemble, PPO (Table 1) for
+3 000 dream episodes from the operators' median command, three seeds (seed k beside member k)
+and the one the other two members' dreams rate best (on the fresh-clone demo, field 2.2, the
+own-dream rule picked the field's lightest of the three), 10 trials on three materials."""
 
 PAPER = PipelinePreset(
     name="paper",
