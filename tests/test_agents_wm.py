@@ -278,7 +278,9 @@ def test_restarts_chosen_in_the_other_members_dreams(data, ensemble):
         member = ensemble / f"member-{x['member']}"
         copied = run / "best" / "world_model" / "weights.pt"
         assert savedmodel.sha256(copied) == savedmodel.sha256(member / "weights.pt")
-        assert len(x["others_returns"]) == 1
+        returns = x["returns_by_member"]
+        assert len(returns) == 2 and x["others_return"] == returns[1 - x["member"]]
+        assert x["all_return"] == pytest.approx(np.mean(returns))
     # The judgement, redone by hand for the first run in member 1's dream.
     ctrl = load_wm_controller(out / "restarts" / "seed-3" / "best")
     worlds, norm, name = load_world(ensemble / "member-1", device="cpu")
@@ -286,7 +288,15 @@ def test_restarts_chosen_in_the_other_members_dreams(data, ensemble):
                       config.kappa, name)  # fmt: skip
     fills = np.random.default_rng([3, 0xC4]).integers(len(dreamer.priming), size=3)
     expected = discounted_return(run_in_dream(ctrl, dreamer, fills, 3)).mean()
-    assert runs[0]["others_returns"][0] == pytest.approx(expected, rel=1e-6)
+    assert runs[0]["returns_by_member"][1] == pytest.approx(expected, rel=1e-6)
+    # choose = all: the same restarts (the same seeds), judged by every member's dream
+    every = root / "agent-all"
+    train_agent(ensemble, path, every, replace(config, choose="all"), progress=False)
+    info = json.loads((every / "restarts.json").read_text())
+    assert info["select"] == "all_return"
+    assert [x["returns_by_member"] for x in info["runs"]] == [x["returns_by_member"] for x in runs]
+    won = next(x for x in info["runs"] if x["chosen"])
+    assert won["all_return"] == max(x["all_return"] for x in info["runs"])
     with pytest.raises(ConfigError, match="ensemble"):
         train_agent(root / "wm", path, root / "others-single", config, progress=False)
     with pytest.raises(ConfigError, match="restarts >= 2"):

@@ -31,7 +31,8 @@ varies widely from seed to seed, so several runs train and one is kept, judged i
 alone (never the test pile). `own` keeps the run its own dream rates best; but a policy's
 own dream rewards exactly the errors that policy learned to exploit. With an ensemble
 (`choose = others`) restart k trains beside member k mod K and is judged in the other
-members' dreams, which share the data but not those errors (`judge_in_other_dreams`).
+members' dreams, which share the data but not those errors (`judge_in_every_dream`;
+`all` averages over every member, its own included).
 
 **Evaluation.** Every `eval_every` episodes a separate batch of dreams runs the policy without
 exploration noise (the mean action) for one episode each (mean reward, predicted mass, loading
@@ -154,7 +155,7 @@ class AgentConfig:
     `field` (the highest field reward on the training materials, the policy before PPO
     included: where the dream overrates what PPO found, the machine's own test decides;
     never the test pile) or `others` (the highest discounted return in the other ensemble
-    members' dreams, `OtherDreams`, the policy before PPO included: a held-out dream, as a
+    members' dreams, `MemberDreams`, the policy before PPO included: a held-out dream, as a
     held-out set stops a fit early)."""
     seed: int = 0
     """Seed of PPO, the dreams and the field evaluation."""
@@ -170,7 +171,10 @@ class AgentConfig:
     is judged in the other members' dreams by the discounted return (γ per agent step) of its
     `best/` policy, driven by the runtime's rules with its own world model reading the
     dreams' samples (`dream.drive.run_in_dream`, the dream test's rules). A policy's own
-    dream rewards the errors it learned to exploit; another member's does not share them."""
+    dream rewards the errors it learned to exploit; another member's does not share them.
+    `all`: the same restarts, judged in every member's dream, its own included (every
+    candidate then has the same judges). Either way `restarts.json` holds each restart's
+    return in every member's dream."""
     choose_dreams: int = 64
     """Dreams per judging member with `choose = others` (primed on the training fillings)."""
     member: int = 0
@@ -570,7 +574,7 @@ RESTARTS = "restarts"
 """Subdirectory of the restarts' own runs (`AgentConfig.restarts`)."""
 
 
-CHOICES = ("own", "others")
+CHOICES = ("own", "others", "all")
 SELECT_KEYS = {"dream": "dream_reward", "field": "field_reward", "others": "others_return"}
 """`AgentConfig.select` → the evaluation column that picks `best/`."""
 
@@ -582,10 +586,11 @@ def _train_restarts(
     """`config.restarts` PPO runs; the one `config.choose` rates best becomes `out`'s
     controller."""
     members = world_members(model_dir)
-    if config.choose == "others" and len(members) < 2:
+    if config.choose != "own" and len(members) < 2:
         raise ConfigError(
-            f"{model_dir}: choose 'others' judges each restart in the other ensemble members' "
-            f"dreams, but it holds {len(members)} world model (train-wm --ensemble K, K >= 2)"
+            f"{model_dir}: choose {config.choose!r} judges each restart in the ensemble "
+            f"members' dreams, but it holds {len(members)} world model (train-wm --ensemble K, "
+            "K >= 2)"
         )
     if not resume and out.exists() and any(out.iterdir()):
         raise CheckpointError(f"{out}: exists and is not empty; pick another --out or --resume")
@@ -595,18 +600,22 @@ def _train_restarts(
         again = resume and (run / savedmodel.LAST / savedmodel.META).is_file()
         if not again and run.exists():
             shutil.rmtree(run)  # killed before its first checkpoint: start it again
-        member = k % len(members) if config.choose == "others" else config.member
+        judged = config.choose != "own"
+        member = k % len(members) if judged else config.member
         sub = replace(config, seed=config.seed + k, restarts=1, choose="own", member=member)
         results.append(train_agent(model_dir, data, run, sub, resume=again, progress=progress))
     runs = [{"seed": config.seed + i, **r.evals[-1]} for i, r in enumerate(results)]
-    if config.choose == "others":
-        owners = [k % len(members) for k in range(config.restarts)]
-        judged = judge_in_other_dreams([r.directory for r in results], owners, members, data,
-                                       config)  # fmt: skip
-        for row, owner, returns in zip(runs, owners, judged, strict=True):
-            row |= {"member": owner, "others_returns": returns,
-                    "others_return": float(np.mean(returns))}  # fmt: skip
-        key = "others_return"
+    if config.choose != "own":
+        # Every restart in every member's dream (its own included), so that both rules and
+        # the matrix behind them are on record.
+        by_member = judge_in_every_dream([r.directory for r in results], members, data, config)
+        for k, (row, returns) in enumerate(zip(runs, by_member, strict=True)):
+            owner = k % len(members)
+            others = [x for j, x in enumerate(returns) if j != owner]
+            row |= {"member": owner, "returns_by_member": returns,
+                    "others_return": float(np.mean(others)),
+                    "all_return": float(np.mean(returns))}  # fmt: skip
+        key = f"{config.choose}_return"
     else:
         key = "dream_reward"
     pick = max(range(len(runs)), key=lambda i: runs[i][key])
@@ -625,10 +634,10 @@ def _train_restarts(
     return AgentResult(out, won.episodes, won.timesteps, seconds, won.timing, won.evals)
 
 
-class OtherDreams:
-    """The judges of `choose = others` and `select = others`: every ensemble member's dream,
-    primed on the same `dreams` training fillings (drawn from `seed`), each policy driven by
-    the runtime's rules with its own world model reading the dream (`dream.drive`)."""
+class MemberDreams:
+    """The judges of `choose` and `select = others`: every ensemble member's dream, primed on
+    the same `choose_dreams` training fillings (drawn from `seed`), each policy driven by the
+    runtime's rules with its own world model reading the dream (`dream.drive`)."""
 
     def __init__(self, members: list[Path], data: str | Path, config: AgentConfig,
                  ticks: int) -> None:  # fmt: skip
@@ -645,28 +654,26 @@ class OtherDreams:
             self.dreamers.append(dreamer)
             self.fills.append(rng.integers(len(dreamer.priming), size=config.choose_dreams))
 
-    def returns(self, controller: Any, own: int) -> list[float]:
-        """The controller's mean discounted return in every member's dream but `own`'s."""
+    def returns(self, controller: Any, members: list[int]) -> list[float]:
+        """The controller's mean discounted return in the dream of each of `members`."""
         from dreamfill.dream.drive import discounted_return, run_in_dream
 
         out = []
-        for j, (dreamer, fills) in enumerate(zip(self.dreamers, self.fills, strict=True)):
-            if j != own:
-                run = run_in_dream(controller, dreamer, fills, self.config.seed)
-                out.append(float(discounted_return(run, self.config.w1).mean()))
+        for j in members:
+            run = run_in_dream(controller, self.dreamers[j], self.fills[j], self.config.seed)
+            out.append(float(discounted_return(run, self.config.w1).mean()))
         return out
 
 
-def judge_in_other_dreams(
-    runs: list[Path], owners: list[int], members: list[Path], data: str | Path,
-    config: AgentConfig,
-) -> list[list[float]]:  # fmt: skip
-    """Each run's `best/` policy in the dreams of every ensemble member but its own (`owners`):
-    the mean discounted return of `config.choose_dreams` dreams per member (`OtherDreams`)."""
+def judge_in_every_dream(
+    runs: list[Path], members: list[Path], data: str | Path, config: AgentConfig
+) -> list[list[float]]:
+    """Each run's `best/` policy in every ensemble member's dream: [run][member] the mean
+    discounted return of `config.choose_dreams` dreams (`MemberDreams`)."""
     controllers = [load_wm_controller(run / savedmodel.BEST, config.device) for run in runs]
-    judge = OtherDreams(members, data, config,
-                        controllers[0].entry.ticks if config.shared_start else 0)  # fmt: skip
-    return [judge.returns(c, owner) for c, owner in zip(controllers, owners, strict=True)]
+    judge = MemberDreams(members, data, config,
+                         controllers[0].entry.ticks if config.shared_start else 0)  # fmt: skip
+    return [judge.returns(c, list(range(len(members)))) for c in controllers]
 
 
 def train_agent(
@@ -693,9 +700,9 @@ def train_agent(
         raise ConfigError(
             "episodes, n_envs, eval_every, restarts and choose_dreams must be positive integers"
         )
-    if config.choose not in CHOICES or (config.choose == "others" and config.restarts < 2):
+    if config.choose not in CHOICES or (config.choose != "own" and config.restarts < 2):
         raise ConfigError(
-            f"choose must be one of {CHOICES} ('others' with restarts >= 2), got "
+            f"choose must be one of {CHOICES} ('others' and 'all' with restarts >= 2), got "
             f"{config.choose!r} with restarts {config.restarts}"
         )
     if config.restarts > 1:
@@ -798,7 +805,7 @@ def train_agent(
                 f"{model_dir}: select 'others' judges the policy in the other ensemble members' "
                 "dreams, but it holds one world model (train-wm --ensemble K, K >= 2)"
             )
-        judge = OtherDreams(members, data, config, prime_ticks)
+        judge = MemberDreams(members, data, config, prime_ticks)
     best_reward = max((e.get(best_key, -np.inf) for e in evals), default=-np.inf)
     data_print = {"source": source, **fingerprint(fills)}
 
@@ -820,7 +827,8 @@ def train_agent(
         ctrl = WMController(world.model, world.normalizer, actor_from_policy(ppo.policy),
                             entry, config.device)  # fmt: skip
         if judge is not None:
-            row["others_return"] = float(np.mean(judge.returns(ctrl, config.member)))
+            others = [j for j in range(len(members)) if j != config.member]
+            row["others_return"] = float(np.mean(judge.returns(ctrl, others)))
         if config.field_fillings and materials:
             seed = config.seed + 104_729 + len(evals)
             field = evaluate_in_field(ctrl, config, materials, seed, config.w1)

@@ -76,7 +76,8 @@ def register(app: typer.Typer) -> None:
         choose: Annotated[
             str,
             typer.Option(help="restarts judged in their own dream (own) or, restart k beside "
-                              "ensemble member k, in the other members' dreams (others)"),
+                              "ensemble member k, in the other members' dreams (others) or in "
+                              "every member's (all)"),
         ] = "own",
         member: Annotated[
             int, typer.Option(help="ensemble member the dreams follow and the policy runs beside")
