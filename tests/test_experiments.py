@@ -43,7 +43,10 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
     assert [e["member"] for e in members] == [0, 1] and members[0]["mass_mape"] == pytest.approx(
         saved["world_model"]["mass_mape"]
     )
-    assert "ensemble members" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert "ensemble members" in report
+    assert saved["agent"]["restarts"]["select"] == "others_return"
+    assert "PPO restarts, the controller chosen by `others_return`" in report
     assert TINY.explore  # the exploring operators' stage runs too
     for k in range(TINY.world_model_members):  # an ensemble, as quick's
         wm_meta = json.loads((out / f"models/world_model/member-{k}/best/meta.json").read_text())
@@ -54,7 +57,6 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
                                      "baseline", "baseline_rl", "field_test_gravel-0-64",
                                      "dream_test_gravel-0-64"}  # fmt: skip
     assert set(saved["dream_test"]["gravel-0-64"]) == set(CONTROLLERS)
-    report = (out / "report.md").read_text()
     assert "![Fig. 14-like, gravel-0-64](field_test/gravel-0-64/fig14.png)" in report
     assert "10.5 %" in report  # the paper's figure beside ours
 

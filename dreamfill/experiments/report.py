@@ -124,7 +124,8 @@ def collect(preset, out: Path, runs, total_seconds: float) -> dict:
             "members": wm.get("members", []),
             "rmse_h1": (wm.get("horizons") or {}).get("1"),
         },
-        "agent": {"evaluations": evals, "last": last, "convergence_episodes": convergence(evals)},
+        "agent": {"evaluations": evals, "last": last, "convergence_episodes": convergence(evals),
+                  "restarts": _read_json(out / "models" / "wm_controller" / "restarts.json")},
         "checks": {test: checks(field.get(test, {}))},
         "timings": {r.name: round(r.seconds, 1) for r in runs},
         "skipped": [r.name for r in runs if r.skipped],
@@ -226,8 +227,23 @@ def write_report(results: dict, path: Path) -> None:
                       f"{_f(rank.get('reward_spearman'), '{:.2f}')}.", ""]  # fmt: skip
     lines += ["## World model", "", "![mass](eval_wm/mass.png) ![horizons](eval_wm/horizons.png)",
               "", "## wm_controller training (cf. Fig. 13)", "",
-              "![Fig. 13-like](models/wm_controller/fig13.png)", "",
-              "## Stage timings", "", "| stage | seconds | this run |", "|---|---|---|"]
+              "![Fig. 13-like](models/wm_controller/fig13.png)", ""]  # fmt: skip
+    restarts = agent.get("restarts") or {}
+    if restarts.get("runs"):
+        lines += [f"PPO restarts, the controller chosen by `{restarts['select']}` "
+                  "(`models/wm_controller/restarts.json`; returns discounted by γ per 225 ms; "
+                  "the field on the training piles):", "",
+                  "| seed | member | own-dream reward (last evaluation) | return in the other "
+                  "members' dreams | in every member's | field mass, time | chosen |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r in restarts["runs"]:
+            lines.append(
+                f"| {r['seed']} | {r.get('member', '—')} | {_f(r.get('dream_reward'), '{:.3f}')} "
+                f"| {_f(r.get('others_return'), '{:.3f}')} | {_f(r.get('all_return'), '{:.3f}')} "
+                f"| {_f(r.get('field_mass'))} kg, {_f(r.get('field_loading_time'), '{:.2f}')} s "
+                f"| {'**yes**' if r.get('chosen') else ''} |")
+        lines.append("")
+    lines += ["## Stage timings", "", "| stage | seconds | this run |", "|---|---|---|"]
     for name, sec in results["timings"].items():
         state = "skipped" if name in results["skipped"] else "ran"
         lines.append(f"| {name} | {sec:.0f} | {state} |")
