@@ -29,7 +29,6 @@ from dreamfill.dream.fidelity import spearman
 from dreamfill.dream.priming import build_priming_set
 from dreamfill.errors import UserError
 from dreamfill.savedmodel import write_json_atomic
-from dreamfill.signals import ACTION_REPEAT, DT
 from dreamfill.table1 import TABLE1
 
 
@@ -102,8 +101,8 @@ def main() -> None:
                            for n in names],
         }
         mass = [field[n][0] for n in names]
-        ret = [field[n][0] / TABLE1.w1 * TABLE1.gamma ** (field[n][1] / (DT * ACTION_REPEAT))
-               for n in names]
+        ret = discounted_return({"mass": np.array(mass), "time": np.array([field[n][1]
+                                 for n in names]), "filled": np.ones(len(names), bool)})
         doc["agreement"] = {}
         for label, s in score.items():
             best = names[int(np.argmax(s))]
