@@ -228,13 +228,16 @@ def test_imitation_start_fits_the_recorded_commands(data):
 
 @pytest.fixture(scope="module")
 def ensemble(data):
-    """A two-member ensemble directory of untrained world models (different weights)."""
+    """A two-member ensemble directory of untrained world models (different weights); their
+    meta.json claims held-out free-running RMSEs of 1.5 and 1.0 (member 1 the fittest)."""
     root, _, fills = data
     ens = root / "ens"
     for k in range(2):
         torch.manual_seed(k)
         model = WorldModel(ModelConfig(hidden_size=8, n_mixtures=2)).eval()
-        save_checkpoint(ens / f"member-{k}", model, Normalizer.fit(fills), {"note": "untrained"})
+        history = [{"epoch": 1, "free_rmse": 1.5 - 0.5 * k}]
+        save_checkpoint(ens / f"member-{k}", model, Normalizer.fit(fills), {"note": "untrained"},
+                        {"history": history})  # fmt: skip
     (ens / "ensemble.json").write_text(json.dumps({"members": ["member-0", "member-1"]}))
     return ens
 
@@ -302,6 +305,45 @@ def test_restarts_chosen_in_the_other_members_dreams(data, ensemble):
     with pytest.raises(ConfigError, match="restarts >= 2"):
         train_agent(ensemble, path, root / "others-one", replace(config, restarts=1),
                     progress=False)  # fmt: skip
+
+
+def test_restarts_all_beside_the_fittest_member_and_judged_in_its_dream(data, ensemble, tmp_path):
+    """choose = fittest: every restart trains beside the member with the lowest held-out
+    free-running RMSE (read from its checkpoint) and the highest discounted return in that
+    member's dream is the controller. A checkpoint without the figure is refused by name."""
+    import shutil
+
+    from dreamfill import savedmodel
+    from dreamfill.worldmodel.checkpoint import held_out_free_rmse
+
+    root, path, _ = data
+    out = tmp_path / "agent-fittest"
+    config = AgentConfig(episodes=2, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
+                         field_fillings=0, restarts=2, choose="fittest", choose_dreams=3,
+                         seed=3)  # fmt: skip
+    train_agent(ensemble, path, out, config, progress=False)
+    info = json.loads((out / "restarts.json").read_text())
+    fit = [held_out_free_rmse(ensemble / f"member-{k}") for k in range(2)]
+    best = int(np.argmin(fit))
+    assert fit == [1.5, 1.0] and info["select"] == "fittest_return"
+    assert info["fittest"] == {"member": best, "held_out_free_rmse": fit}
+    for x in info["runs"]:
+        assert x["member"] == best and x["fittest_return"] == x["returns_by_member"][best]
+        copied = out / "restarts" / f"seed-{x['seed']}" / "best" / "world_model" / "weights.pt"
+        assert savedmodel.sha256(copied) == savedmodel.sha256(
+            ensemble / f"member-{best}" / "weights.pt"
+        )
+    won = next(x for x in info["runs"] if x["chosen"])
+    assert won["fittest_return"] == max(x["fittest_return"] for x in info["runs"])
+    # a member whose meta.json lacks the figure: a clear error naming the file
+    broken = tmp_path / "broken"
+    shutil.copytree(ensemble, broken)
+    meta = broken / "member-1" / "meta.json"
+    doc = json.loads(meta.read_text())
+    doc["history"] = []
+    meta.write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="meta.json.*free_rmse"):
+        train_agent(broken, path, tmp_path / "agent-broken", config, progress=False)
 
 
 def test_select_by_the_other_members_dreams(data, ensemble):
@@ -394,3 +436,12 @@ def test_restarts_keep_the_run_the_dream_rates_best(data):
         train_agent(root / "wm", path, out, replace(config, restarts=1), resume=True,
                     progress=False)  # fmt: skip
     assert not list(out.glob(".*tmp*")) and not list(out.glob(".*.old"))  # no leftovers
+    # jobs = 2: the same restarts in two worker processes (one torch thread each, as this
+    # test's) give the same evaluations, the same choice and the same policies.
+    side = root / "agent-restarts-jobs"
+    train_agent(root / "wm", path, side, config, progress=False, jobs=2)
+    assert json.loads((side / "restarts.json").read_text()) == info
+    for x in runs:
+        a, b = (torch.load(d / "restarts" / f"seed-{x['seed']}" / "last" / "policy.pt",
+                           weights_only=True) for d in (out, side))  # fmt: skip
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -3,6 +3,7 @@ skip and resume, a TOML material, and clear errors for bad controller names and 
 
 import json
 
+import numpy as np
 import pytest
 
 from dreamfill.errors import UserError
@@ -11,6 +12,7 @@ from dreamfill.experiments.pipeline import run_pipeline
 from dreamfill.experiments.presets import PIPELINE_PRESETS, QUICK, TINY
 from dreamfill.experiments.stages import STAMPS, Stage, run_stage
 from dreamfill.field import MACHINES, MATERIALS
+from dreamfill.worldmodel.checkpoint import held_out_free_rmse
 
 CONTROLLERS = ("operator", "baseline", "baseline_rl", "wm_controller")
 
@@ -45,14 +47,17 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
     )
     report = (out / "report.md").read_text()
     assert "ensemble members" in report
-    assert saved["agent"]["restarts"]["select"] == "others_return"
-    assert "PPO restarts, the controller chosen by `others_return`" in report
+    assert saved["agent"]["restarts"]["select"] == "fittest_return"
+    assert "PPO restarts, the controller chosen by `fittest_return`" in report
     assert TINY.explore  # the exploring operators' stage runs too
     for k in range(TINY.world_model_members):  # an ensemble, as quick's
         wm_meta = json.loads((out / f"models/world_model/member-{k}/best/meta.json").read_text())
         assert "explore-" in json.dumps(wm_meta)  # the world model learnt from them
     choice = json.loads((out / "models/wm_controller/restarts.json").read_text())
-    assert choice["select"] == "others_return" and len(choice["runs"]) == 2
+    assert choice["select"] == "fittest_return" and len(choice["runs"]) == 2
+    fit = [held_out_free_rmse(out / f"models/world_model/member-{k}") for k in range(2)]
+    assert choice["fittest"] == {"member": int(np.argmin(fit)), "held_out_free_rmse": fit}
+    assert {r["member"] for r in choice["runs"]} == {choice["fittest"]["member"]}
     assert set(saved["timings"]) >= {"worksite", "label", "explore", "world_model", "wm_controller",
                                      "baseline", "baseline_rl", "field_test_gravel-0-64",
                                      "dream_test_gravel-0-64"}  # fmt: skip
@@ -170,8 +175,6 @@ def test_missing_model_directory_and_world_model_are_user_errors(tmp_path):
 def test_dream_test_takes_each_dream_where_it_ends(tiny):
     """A dream's mass and time are those of the step it ended at, not of the batch's last: in
     a batch each dream reports what it reports alone (κ = 0, a deterministic controller)."""
-    import numpy as np
-
     from dreamfill.dream.core import Dreamer, load_world
     from dreamfill.dream.drive import run_in_dream
     from dreamfill.dream.priming import build_priming_set
@@ -249,9 +252,12 @@ def test_choosing_in_other_members_dreams_needs_an_ensemble():
 
     from dreamfill.errors import ConfigError
 
-    bad = dataclasses.replace(TINY, world_model_members=1)
-    with pytest.raises(ConfigError, match="world_model_members >= 2"):
-        bad.check()
+    for choose in ("others", "all"):
+        agent = dataclasses.replace(TINY.agent, choose=choose)
+        bad = dataclasses.replace(TINY, world_model_members=1, agent=agent)
+        with pytest.raises(ConfigError, match="world_model_members >= 2"):
+            bad.check()
+    dataclasses.replace(TINY, world_model_members=1).check()  # fittest: one model is fine
 
 
 def test_explore_sets_of_one_material_are_refused():

@@ -69,6 +69,7 @@ import csv
 import math
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -86,7 +87,12 @@ from dreamfill.dataset import Normalizer, fingerprint
 from dreamfill.errors import CheckpointError, ConfigError
 from dreamfill.signals import ACTION_REPEAT, ACTIONS, DT, OBSERVATIONS, prime_length
 from dreamfill.table1 import TABLE1
-from dreamfill.worldmodel.checkpoint import load_checkpoint, resolve_checkpoint, world_members
+from dreamfill.worldmodel.checkpoint import (
+    held_out_free_rmse,
+    load_checkpoint,
+    resolve_checkpoint,
+    world_members,
+)
 from dreamfill.worldmodel.model import WorldModel
 
 KIND = "wm_controller"
@@ -173,8 +179,13 @@ class AgentConfig:
     dreams' samples (`dream.drive.run_in_dream`, the dream test's rules). A policy's own
     dream rewards the errors it learned to exploit; another member's does not share them.
     `all`: the same restarts, judged in every member's dream, its own included (every
-    candidate then has the same judges). Either way `restarts.json` holds each restart's
-    return in every member's dream."""
+    candidate then has the same judges). `fittest`: every restart trains beside the member
+    whose free-running rollouts fit its own held-out fillings best (the lowest `free_rmse` of
+    its best/ epoch, `worldmodel.checkpoint.held_out_free_rmse`: no field and no test pile)
+    and is judged by its discounted return in that member's dream; a dream that predicts
+    worse judges worse (on the demo's ensemble, only the fittest member ranked ten PPO
+    policies as the field does). Either way `restarts.json` holds each restart's return in
+    every member's dream."""
     choose_dreams: int = 64
     """Dreams per judging member with `choose = others` (primed on the training fillings)."""
     member: int = 0
@@ -206,9 +217,13 @@ AGENT_PRESETS: dict[str, AgentConfig] = {
     # 6.2 t in the field (2.7, 7.5 and 3.5 s; dream 6.6, 7.9 and 6.8 t): the dream's reward
     # ranked them as the field does, so the dream alone picks the run. On field 2.2 the own
     # dream ranked them against the field; the quick pipeline chooses with `choose = others`
-    # on a 3-member ensemble (experiments.presets.QUICK).
-    "quick": AgentConfig(episodes=3000, eval_every=1000, field_fillings=6,
-                         init_command="operator", restarts=3),  # fmt: skip
+    # on a 3-member ensemble (experiments.presets.QUICK). 10 000 episodes, not 3 000: on the
+    # demo's ensemble (field 2.2) the field's mass still rose by about 100 kg per 1 000
+    # episodes after 3 000 (ten seeds, 6.4 → 7.5 t on the training piles); the paper's PPO
+    # converged after about 10 000. Four restarts: two at a time on two cores take as long as
+    # three.
+    "quick": AgentConfig(episodes=10_000, eval_every=1000, field_fillings=6,
+                         init_command="operator", restarts=4),  # fmt: skip
 }
 """Named agent configurations (the pipeline's presets point here)."""
 
@@ -574,47 +589,78 @@ RESTARTS = "restarts"
 """Subdirectory of the restarts' own runs (`AgentConfig.restarts`)."""
 
 
-CHOICES = ("own", "others", "all")
+CHOICES = ("own", "others", "all", "fittest")
 SELECT_KEYS = {"dream": "dream_reward", "field": "field_reward", "others": "others_return"}
 """`AgentConfig.select` → the evaluation column that picks `best/`."""
 
 
 def _train_restarts(
     model_dir: str | Path, data: str | Path, out: Path, config: AgentConfig, resume: bool,
-    progress: bool,
+    progress: bool, jobs: int = 1,
 ) -> AgentResult:  # fmt: skip
     """`config.restarts` PPO runs; the one `config.choose` rates best becomes `out`'s
-    controller."""
+    controller. The runs go one after another, or `jobs` at a time in processes that share
+    this process's torch threads: each run's numbers are those of a lone run with that many
+    threads (PPO on a 64-unit policy beside a 64-unit dream does not keep two cores busy)."""
+    t_start = time.perf_counter()
     members = world_members(model_dir)
-    if config.choose != "own" and len(members) < 2:
+    if config.choose in ("others", "all") and len(members) < 2:
         raise ConfigError(
             f"{model_dir}: choose {config.choose!r} judges each restart in the ensemble "
             f"members' dreams, but it holds {len(members)} world model (train-wm --ensemble K, "
             "K >= 2)"
         )
+    fit = [held_out_free_rmse(m) for m in members] if config.choose == "fittest" else []
+    fittest = int(np.argmin(fit)) if fit else None
     if not resume and out.exists() and any(out.iterdir()):
         raise CheckpointError(f"{out}: exists and is not empty; pick another --out or --resume")
-    results = []
+    runs_args = []
     for k in range(config.restarts):
         run = out / RESTARTS / f"seed-{config.seed + k}"
         again = resume and (run / savedmodel.LAST / savedmodel.META).is_file()
         if not again and run.exists():
             shutil.rmtree(run)  # killed before its first checkpoint: start it again
-        judged = config.choose != "own"
-        member = k % len(members) if judged else config.member
+        member = {"own": config.member, "fittest": fittest}.get(config.choose, k % len(members))
         sub = replace(config, seed=config.seed + k, restarts=1, choose="own", member=member)
-        results.append(train_agent(model_dir, data, run, sub, resume=again, progress=progress))
+        runs_args.append((run, sub, again))
+    jobs = max(1, min(jobs, config.restarts))
+    if jobs == 1:
+        results = [train_agent(model_dir, data, run, sub, resume=again, progress=progress)
+                   for run, sub, again in runs_args]  # fmt: skip
+    else:
+        import multiprocessing
+        from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+
+        from tqdm import tqdm
+
+        threads = max(1, torch.get_num_threads() // jobs)
+        ctx = multiprocessing.get_context("spawn")
+        bar = tqdm(total=config.restarts * config.episodes, unit="episode",
+                   desc=f"train-agent ({config.restarts} restarts, {jobs} at a time)",
+                   disable=not progress)  # fmt: skip
+        with multiprocessing.Manager() as manager, \
+                ProcessPoolExecutor(jobs, mp_context=ctx) as pool:  # fmt: skip
+            episodes = manager.Queue()
+            futures = [pool.submit(_train_restart, threads, model_dir, data, run, sub, again,
+                                   episodes)
+                       for run, sub, again in runs_args]  # fmt: skip
+            while not all(f.done() for f in futures):
+                wait(futures, timeout=0.5, return_when=FIRST_EXCEPTION)
+                while not episodes.empty():
+                    bar.update(episodes.get())
+            bar.close()
+            results = [f.result() for f in futures]
     runs = [{"seed": config.seed + i, **r.evals[-1]} for i, r in enumerate(results)]
     if config.choose != "own":
         # Every restart in every member's dream (its own included), so that both rules and
         # the matrix behind them are on record.
         by_member = judge_in_every_dream([r.directory for r in results], members, data, config)
-        for k, (row, returns) in enumerate(zip(runs, by_member, strict=True)):
-            owner = k % len(members)
-            others = [x for j, x in enumerate(returns) if j != owner]
-            row |= {"member": owner, "returns_by_member": returns,
+        for (_, sub, _), row, returns in zip(runs_args, runs, by_member, strict=True):
+            others = [x for j, x in enumerate(returns) if j != sub.member] or [float("nan")]
+            row |= {"member": sub.member, "returns_by_member": returns,
                     "others_return": float(np.mean(others)),
-                    "all_return": float(np.mean(returns))}  # fmt: skip
+                    "all_return": float(np.mean(returns)),
+                    "fittest_return": returns[fittest] if fit else float("nan")}  # fmt: skip
         key = f"{config.choose}_return"
     else:
         key = "dream_reward"
@@ -629,9 +675,21 @@ def _train_restarts(
                 shutil.copy2(entry, tmp)
     for i, row in enumerate(runs):
         row["chosen"] = i == pick
-    savedmodel.write_json_atomic(out / "restarts.json", {"select": key, "runs": runs})
-    seconds = sum(r.seconds for r in results)
+    doc = {"select": key, "runs": runs}
+    if fit:
+        doc["fittest"] = {"member": fittest, "held_out_free_rmse": fit}
+    savedmodel.write_json_atomic(out / "restarts.json", doc)
+    seconds = time.perf_counter() - t_start
     return AgentResult(out, won.episodes, won.timesteps, seconds, won.timing, won.evals)
+
+
+def _train_restart(threads: int, model_dir, data, run: Path, config: AgentConfig,
+                   resume: bool, episodes: Any) -> AgentResult:  # fmt: skip
+    """One PPO restart in a worker process (`_train_restarts(jobs > 1)`); its episodes go
+    to the parent's bar through the queue `episodes`."""
+    torch.set_num_threads(threads)
+    return train_agent(model_dir, data, run, config, resume=resume, progress=False,
+                       report=episodes.put)  # fmt: skip
 
 
 class MemberDreams:
@@ -683,8 +741,13 @@ def train_agent(
     config: AgentConfig = AgentConfig(),
     resume: bool = False,
     progress: bool = True,
+    jobs: int = 1,
+    report: Callable[[int], None] | None = None,
 ) -> AgentResult:
-    """Train the wm_controller with PPO in the dream; see the module docstring."""
+    """Train the wm_controller with PPO in the dream; see the module docstring. With
+    `config.restarts > 1`, `jobs` restarts run at a time (`_train_restarts`). `report` is
+    called with the episodes done (those of a resumed run first, then each dream step's): a
+    parent process's progress bar."""
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecEnvWrapper
     from tqdm import tqdm
@@ -706,7 +769,7 @@ def train_agent(
             f"{config.choose!r} with restarts {config.restarts}"
         )
     if config.restarts > 1:
-        return _train_restarts(model_dir, data, out, config, resume, progress)
+        return _train_restarts(model_dir, data, out, config, resume, progress, jobs)
     if resume and (out / RESTARTS).is_dir():
         raise ConfigError(
             f"{out}: holds the runs of {len(list((out / RESTARTS).iterdir()))} PPO restarts "
@@ -851,6 +914,8 @@ def train_agent(
 
     bar = tqdm(total=config.episodes, initial=min(done_eps, config.episodes), unit="episode",
                desc="train-agent", disable=not progress)  # fmt: skip
+    if report is not None and done_eps:
+        report(min(done_eps, config.episodes))
 
     class Episodes(BaseCallback):
         def _on_rollout_start(self) -> None:
@@ -870,6 +935,8 @@ def train_agent(
                 self.locals["infos"],
                 self.locals["rewards"],
             )
+            if report is not None and dones.any():
+                report(min(int(dones.sum()), config.episodes - done_eps))
             for i in np.flatnonzero(dones):
                 done_eps += 1
                 row = {"episode": float(done_eps), "timesteps": float(self.num_timesteps),

@@ -77,12 +77,17 @@ def register(app: typer.Typer) -> None:
             str,
             typer.Option(help="restarts judged in their own dream (own) or, restart k beside "
                               "ensemble member k, in the other members' dreams (others) or in "
-                              "every member's (all)"),
+                              "every member's (all); or all beside, and judged in, the member "
+                              "that fits its held-out fillings best (fittest)"),
         ] = "own",
         member: Annotated[
             int, typer.Option(help="ensemble member the dreams follow and the policy runs beside")
         ] = 0,
         device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
+        jobs: Annotated[
+            int, typer.Option(help="restarts trained at once, in processes sharing the torch "
+                                   "threads")
+        ] = 1,
         resume: Annotated[bool, typer.Option(help="continue the run in --out from last/")] = False,
     ) -> None:
         """Train the wm_controller: PPO (Table 1) in the dream (BatchedDreamEnv)."""
@@ -95,7 +100,7 @@ def register(app: typer.Typer) -> None:
                              guard_threshold=guard_threshold, shared_start=shared_start,
                              init_command=init_command, select=select,
                              restarts=restarts, choose=choose, member=member)  # fmt: skip
-        r = train_agent(model, data, out, config, resume=resume)
+        r = train_agent(model, data, out, config, resume=resume, jobs=jobs)
         t = r.timing
         last = r.evals[-1] if r.evals else {}
         typer.echo(

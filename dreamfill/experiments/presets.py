@@ -44,8 +44,8 @@ class PipelinePreset:
     """Override of the preset's max_epochs (None: the preset's)."""
     world_model_members: int = 1
     """World models trained (`train-wm --ensemble K`: seeds seed … seed + K − 1, one split);
-    with K ≥ 2, `DIR/models/world_model/` is the ensemble directory and `agent.choose =
-    "others"` judges each PPO restart in the other members' dreams."""
+    with K ≥ 2, `DIR/models/world_model/` is the ensemble directory, from which `agent.choose`
+    picks the dreams PPO trains and is judged in."""
     agent: AgentConfig = field(default_factory=AgentConfig)
     """PPO in the dream (train-agent)."""
     validation: FillsConfig = FillsConfig(machine="validation", operator="op-v",
@@ -80,9 +80,10 @@ class PipelinePreset:
             raise ConfigError(f"preset {self.name}: trials and dreams must be positive")
         if self.world_model_members < 1:
             raise ConfigError(f"preset {self.name}: world_model_members must be >= 1")
-        if self.agent.choose == "others" and self.world_model_members < 2:
+        if self.agent.choose in ("others", "all") and self.world_model_members < 2:
             raise ConfigError(
-                f"preset {self.name}: agent.choose 'others' needs world_model_members >= 2"
+                f"preset {self.name}: agent.choose {self.agent.choose!r} needs "
+                "world_model_members >= 2"
             )
         materials = [c.material for c in self.explore]
         if len(set(materials)) != len(materials):
@@ -102,7 +103,7 @@ TINY = PipelinePreset(
     world_model_epochs=1,
     world_model_members=2,
     agent=AgentConfig(episodes=16, n_envs=4, n_steps=32, eval_every=16, eval_dreams=4,
-                      field_fillings=1, restarts=2, choose="others",
+                      field_fillings=1, restarts=2, choose="fittest",
                       choose_dreams=4),  # fmt: skip
     validation=FillsConfig(machine="validation", operator="op-v", material=TEST_MATERIAL, n=4,
                            faces=2),  # fmt: skip
@@ -124,13 +125,13 @@ QUICK = PipelinePreset(
     explore=explore_sets(),
     world_model="dream",
     world_model_members=3,
-    agent=replace(AGENT_PRESETS["quick"], choose="others"),
+    agent=replace(AGENT_PRESETS["quick"], choose="fittest"),
 )
 """`make demo`: ~1 000 recorded fillings and 600 of exploring operators with dithered
 commands, the 64-unit residual world model (`dream`) as a 3-member ensemble, PPO (Table 1) for
-3 000 dream episodes from the operators' median command, three seeds (seed k beside member k)
-and the one the other two members' dreams rate best (on the fresh-clone demo, field 2.2, the
-own-dream rule picked the field's lightest of the three), 10 trials on three materials."""
+10 000 dream episodes from the operators' median command, four seeds, two at a time, all in
+the dream of the member that fits its held-out fillings best, and the one that member's dream
+rates best (`AgentConfig.choose`), 10 trials on three materials."""
 
 PAPER = PipelinePreset(
     name="paper",

@@ -233,15 +233,22 @@ def write_report(results: dict, path: Path) -> None:
         lines += [f"PPO restarts, the controller chosen by `{restarts['select']}` "
                   "(`models/wm_controller/restarts.json`; returns discounted by γ per 225 ms; "
                   "the field on the training piles):", "",
-                  "| seed | member | own-dream reward (last evaluation) | return in the other "
-                  "members' dreams | in every member's | field mass, time | chosen |",
-                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "| seed | member | own-dream reward (last evaluation) | discounted return in "
+                  "each member's dream (0 / 1 / …) | field mass, time | chosen |",
+                  "|---|---|---|---|---|---|"]  # fmt: skip
         for r in restarts["runs"]:
+            by_member = " / ".join(f"{x:.3f}" for x in r.get("returns_by_member", [])) or "—"
             lines.append(
                 f"| {r['seed']} | {r.get('member', '—')} | {_f(r.get('dream_reward'), '{:.3f}')} "
-                f"| {_f(r.get('others_return'), '{:.3f}')} | {_f(r.get('all_return'), '{:.3f}')} "
+                f"| {by_member} "
                 f"| {_f(r.get('field_mass'))} kg, {_f(r.get('field_loading_time'), '{:.2f}')} s "
                 f"| {'**yes**' if r.get('chosen') else ''} |")
+        if "fittest" in restarts:
+            fit = restarts["fittest"]
+            rmse = " / ".join(f"{x:.3f}" for x in fit["held_out_free_rmse"])
+            lines += ["", f"Every restart trained in member {fit['member']}'s dream: its "
+                      "free-running RMSE on the world model's own held-out fillings is the "
+                      f"lowest (member 0 / 1 / …: {rmse} of the signals' std)."]  # fmt: skip
         lines.append("")
     lines += ["## Stage timings", "", "| stage | seconds | this run |", "|---|---|---|"]
     for name, sec in results["timings"].items():

@@ -17,6 +17,7 @@ the old checkpoint or the new one, never a mix.
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -127,6 +128,22 @@ def world_members(directory: str | Path) -> list[Path]:
     if (Path(directory) / ENSEMBLE).is_file():
         return ensemble_members(directory)
     return [Path(directory)]
+
+
+def held_out_free_rmse(directory: str | Path) -> float:
+    """The checkpoint's free-running RMSE on its training's own held-out fillings (h = T,
+    κ = 0, signals' std; `train.free_running_rmse`) at the epoch it was saved: the last entry
+    of its meta.json history. A CheckpointError names the file where it is missing."""
+    directory = resolve_checkpoint(directory)
+    meta = read_meta(directory)
+    history = meta.get("history")
+    value = history[-1].get("free_rmse") if isinstance(history, list) and history else None
+    if not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise CheckpointError(
+            f"{directory / savedmodel.META}: field 'history' must end with the saved epoch's "
+            f"held-out 'free_rmse' (a finite number), got {value!r}; retrain with train-wm"
+        )
+    return float(value)
 
 
 def load_ensemble(
