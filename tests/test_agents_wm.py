@@ -423,6 +423,8 @@ def test_restarts_keep_the_run_the_dream_rates_best(data):
     assert r.evals[-1]["dream_reward"] == won["dream_reward"]
     for x in runs:
         assert (out / "restarts" / f"seed-{x['seed']}" / "last" / "meta.json").is_file()
+        evals = pl.read_csv(out / "restarts" / f"seed-{x['seed']}" / "eval.csv")
+        assert x["best"]["dream_reward"] == pytest.approx(evals["dream_reward"].max())
     chosen = out / "restarts" / f"seed-{won['seed']}"
     for name in ("eval.csv", "curves.csv"):
         assert (out / name).read_bytes() == (chosen / name).read_bytes()

@@ -187,7 +187,8 @@ class AgentConfig:
     policies as the field does). Either way `restarts.json` holds each restart's return in
     every member's dream."""
     choose_dreams: int = 64
-    """Dreams per judging member with `choose = others` (primed on the training fillings)."""
+    """Dreams per judging member with `choose` others, all or fittest (primed on the
+    training fillings)."""
     member: int = 0
     """Ensemble member (of a `train-wm --ensemble K` world model) the dreams follow and the
     controller runs beside and is saved with. Without a guard only that member is stepped."""
@@ -218,10 +219,10 @@ AGENT_PRESETS: dict[str, AgentConfig] = {
     # ranked them as the field does, so the dream alone picks the run. On field 2.2 the own
     # dream ranked them against the field; the quick pipeline chooses with `choose = others`
     # on a 3-member ensemble (experiments.presets.QUICK). 10 000 episodes, not 3 000: on the
-    # demo's ensemble (field 2.2) the field's mass still rose by about 100 kg per 1 000
-    # episodes after 3 000 (ten seeds, 6.4 → 7.5 t on the training piles); the paper's PPO
-    # converged after about 10 000. Four restarts: two at a time on two cores take as long as
-    # three.
+    # demo's ensemble (field 2.2) the field's mass on the training piles still rose after
+    # 3 000, from 6.67 t to 7.03 t at 10 000 (mean of ten seeds' evaluations, 6 fillings
+    # each); the paper's PPO converged after about 10 000. Four restarts: two at a time on
+    # two cores take as long as three.
     "quick": AgentConfig(episodes=10_000, eval_every=1000, field_fillings=6,
                          init_command="operator", restarts=4),  # fmt: skip
 }
@@ -650,7 +651,11 @@ def _train_restarts(
                     bar.update(episodes.get())
             bar.close()
             results = [f.result() for f in futures]
-    runs = [{"seed": config.seed + i, **r.evals[-1]} for i, r in enumerate(results)]
+    # each run's last evaluation, and that of its best/ (the policy judged and kept)
+    runs = [{"seed": config.seed + i, **r.evals[-1],
+             "best": savedmodel.read_json(r.directory / savedmodel.BEST / savedmodel.META,
+                                          "the run's best/")["eval"]}
+            for i, r in enumerate(results)]  # fmt: skip
     if config.choose != "own":
         # Every restart in every member's dream (its own included), so that both rules and
         # the matrix behind them are on record.

@@ -234,15 +234,16 @@ def write_report(results: dict, path: Path) -> None:
                   "(`models/wm_controller/restarts.json`; returns discounted by γ per 225 ms; "
                   "the field on the training piles):", "",
                   "| seed | member | own-dream reward (last evaluation) | discounted return in "
-                  "each member's dream (0 / 1 / …) | field mass, time | chosen |",
+                  "each member's dream (0 / 1 / …) | field mass, time (best/) | chosen |",
                   "|---|---|---|---|---|---|"]  # fmt: skip
         for r in restarts["runs"]:
             by_member = " / ".join(f"{x:.3f}" for x in r.get("returns_by_member", [])) or "—"
+            best = r.get("best", r)  # best/'s evaluation (older files: the last one)
             lines.append(
                 f"| {r['seed']} | {r.get('member', '—')} | {_f(r.get('dream_reward'), '{:.3f}')} "
                 f"| {by_member} "
-                f"| {_f(r.get('field_mass'))} kg, {_f(r.get('field_loading_time'), '{:.2f}')} s "
-                f"| {'**yes**' if r.get('chosen') else ''} |")
+                f"| {_f(best.get('field_mass'))} kg, {_f(best.get('field_loading_time'), '{:.2f}')}"
+                f" s | {'**yes**' if r.get('chosen') else ''} |")
         if "fittest" in restarts:
             fit = restarts["fittest"]
             rmse = " / ".join(f"{x:.3f}" for x in fit["held_out_free_rmse"])
