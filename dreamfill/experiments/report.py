@@ -230,15 +230,17 @@ def write_report(results: dict, path: Path) -> None:
               "![Fig. 13-like](models/wm_controller/fig13.png)", ""]  # fmt: skip
     restarts = agent.get("restarts") or {}
     if restarts.get("runs"):
+        # best/'s evaluation (the policy judged and kept); files before it: the last one
+        which = "best/" if all("best" in r for r in restarts["runs"]) else "last evaluation"
         lines += [f"PPO restarts, the controller chosen by `{restarts['select']}` "
                   "(`models/wm_controller/restarts.json`; returns discounted by γ per 225 ms; "
                   "the field on the training piles):", "",
                   "| seed | member | own-dream reward (last evaluation) | discounted return in "
-                  "each member's dream (0 / 1 / …) | field mass, time (best/) | chosen |",
+                  f"each member's dream (0 / 1 / …) | field mass, time ({which}) | chosen |",
                   "|---|---|---|---|---|---|"]  # fmt: skip
         for r in restarts["runs"]:
             by_member = " / ".join(f"{x:.3f}" for x in r.get("returns_by_member", [])) or "—"
-            best = r.get("best", r)  # best/'s evaluation (older files: the last one)
+            best = r["best"] if which == "best/" else r
             lines.append(
                 f"| {r['seed']} | {r.get('member', '—')} | {_f(r.get('dream_reward'), '{:.3f}')} "
                 f"| {by_member} "
