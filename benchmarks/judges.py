@@ -48,10 +48,12 @@ def main() -> None:
                    help="a train-agent run directory (its best/ is judged)")  # fmt: skip
     p.add_argument("--material", action="append", default=None, help="test pile(s)")
     p.add_argument("--seed", type=int, default=0, help="the judges' priming seed")
+    p.add_argument("--dreams", type=int, default=AGENT_PRESETS["quick"].choose_dreams,
+                   help="dreams per member (train-agent's choose_dreams)")  # fmt: skip
     p.add_argument("--json", type=Path)
     args = p.parse_args()
     members = world_members(args.world_model)
-    config = replace(AGENT_PRESETS["quick"], seed=args.seed)
+    config = replace(AGENT_PRESETS["quick"], seed=args.seed, choose_dreams=args.dreams)
     matrix = judge_in_every_dream(args.run, members, args.data, config)
     names = pl.read_parquet(args.data, columns=["material"])["material"].unique().to_list()
     train = sorted(m for m in names if m in MATERIALS)
@@ -82,7 +84,7 @@ def main() -> None:
     if args.json:
         write_json_atomic(args.json, {"policies": rows, "held_out_free_rmse": fit,
                                       "agreement": agreement, "field_seed": FIELD_SEED,
-                                      "judge_seed": args.seed})  # fmt: skip
+                                      "judge_seed": args.seed, "dreams": args.dreams})  # fmt: skip
 
 
 if __name__ == "__main__":
