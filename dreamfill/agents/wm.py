@@ -32,7 +32,10 @@ alone (never the test pile). `own` keeps the run its own dream rates best; but a
 own dream rewards exactly the errors that policy learned to exploit. With an ensemble
 (`choose = others`) restart k trains beside member k mod K and is judged in the other
 members' dreams, which share the data but not those errors (`judge_in_every_dream`;
-`all` averages over every member, its own included).
+`all` averages over every member, its own included). But a member that predicts worse also
+judges worse: `fittest` trains every restart beside the member whose free-running rollouts
+fit the world model's own held-out fillings best and judges them in its dream (the quick
+preset's; the README's "Which dream to train and choose in" has the numbers).
 
 **Evaluation.** Every `eval_every` episodes a separate batch of dreams runs the policy without
 exploration noise (the mean action) for one episode each (mean reward, predicted mass, loading
@@ -208,7 +211,7 @@ class AgentConfig:
 AGENT_PRESETS: dict[str, AgentConfig] = {
     # The paper's 30 000 episodes; best/ by the dream's reward.
     "paper": AgentConfig(),
-    # The quick pipeline's: 3 000 episodes (about 1.5 min on one shared core), the field on
+    # The quick pipeline's: the field on
     # the training piles every 1 000 episodes and before PPO (the Fig. 13 gap), best/ by the
     # dream's reward, as in the paper: the controller is trained and chosen in the dream alone.
     # From the operators' median command: on the `dream` world model (field 2.1) the imitated
@@ -217,8 +220,9 @@ AGENT_PRESETS: dict[str, AgentConfig] = {
     # Three restarts: on the pipeline's `dream` model three PPO seeds ended at 5.4, 7.5 and
     # 6.2 t in the field (2.7, 7.5 and 3.5 s; dream 6.6, 7.9 and 6.8 t): the dream's reward
     # ranked them as the field does, so the dream alone picks the run. On field 2.2 the own
-    # dream ranked them against the field; the quick pipeline chooses with `choose = others`
-    # on a 3-member ensemble (experiments.presets.QUICK). 10 000 episodes, not 3 000: on the
+    # dream ranked them against the field; the quick pipeline trains and chooses on a
+    # 3-member ensemble (`choose`, experiments.presets.QUICK). 10 000 episodes, not 3 000 (1.5
+    # min on one core; 10 000 take about 3 min beside a second run): on the
     # demo's ensemble (field 2.2) the field's mass on the training piles still rose after
     # 3 000, from 6.67 t to 7.03 t at 10 000 (mean of ten seeds' evaluations, 6 fillings
     # each); the paper's PPO converged after about 10 000. Four restarts: two at a time on
