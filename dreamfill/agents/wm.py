@@ -32,10 +32,10 @@ alone (never the test pile). `own` keeps the run its own dream rates best; but a
 own dream rewards exactly the errors that policy learned to exploit. With an ensemble
 (`choose = others`) restart k trains beside member k mod K and is judged in the other
 members' dreams, which share the data but not those errors (`judge_in_every_dream`;
-`all` averages over every member, its own included). But a member that predicts worse also
-judges worse: `fittest` trains every restart beside the member whose free-running rollouts
-fit the world model's own held-out fillings best and judges them in its dream (the quick
-preset's; the README's "Which dream to train and choose in" has the numbers).
+`all` averages over every member, its own included). `fittest` trains every restart beside
+the member whose free-running rollouts fit the world model's own held-out fillings best and
+judges them in its dream (the quick preset's; the README's "Which dream to train and choose
+in" has the numbers for and against each rule).
 
 **Evaluation.** Every `eval_every` episodes a separate batch of dreams runs the policy without
 exploration noise (the mean action) for one episode each (mean reward, predicted mass, loading
@@ -185,10 +185,10 @@ class AgentConfig:
     candidate then has the same judges). `fittest`: every restart trains beside the member
     whose free-running rollouts fit its own held-out fillings best (the lowest `free_rmse` of
     its best/ epoch, `worldmodel.checkpoint.held_out_free_rmse`: no field and no test pile)
-    and is judged by its discounted return in that member's dream; a dream that predicts
-    worse judges worse (on the demo's ensemble, only the fittest member ranked ten PPO
-    policies as the field does). Either way `restarts.json` holds each restart's return in
-    every member's dream."""
+    and is judged by its discounted return in that member's dream (on the demo's ensemble
+    only the fittest member ranked twelve PPO policies as the field does; on a second
+    ensemble it did not, see the README). Either way `restarts.json` holds each restart's
+    return in every member's dream."""
     choose_dreams: int = 64
     """Dreams per judging member with `choose` others, all or fittest (primed on the
     training fillings)."""
