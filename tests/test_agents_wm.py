@@ -408,18 +408,23 @@ def test_select_by_the_field_evaluates_the_policy_before_ppo(data):
 
 
 def test_restarts_keep_the_run_the_dream_rates_best(data):
-    """restarts = 3: three PPO seeds in restarts/seed-S/; the one with the highest last dream
-    evaluation reward is copied to the directory as the controller, the choice recorded."""
+    """restarts = 3: three PPO seeds in restarts/seed-S/; the one whose best/ policy earns the
+    highest discounted return in its own dream is copied to the directory as the controller,
+    the choice recorded."""
     root, path, _ = data
     out = root / "agent-restarts"
     config = AgentConfig(episodes=2, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
-                         field_fillings=0, restarts=3, seed=5)  # fmt: skip
+                         field_fillings=0, restarts=3, seed=5, choose_dreams=3)  # fmt: skip
     r = train_agent(root / "wm", path, out, config, progress=False)
     info = json.loads((out / "restarts.json").read_text())
     runs = info["runs"]
+    assert info["select"] == "own_return"
     assert [x["seed"] for x in runs] == [5, 6, 7] and sum(x["chosen"] for x in runs) == 1
+    for x in runs:  # one world model: its dream is every run's own, and there are no others
+        assert x["member"] == 0 and x["own_return"] == x["returns_by_member"][0]
+        assert "others_return" not in x and "fittest_return" not in x
     won = next(x for x in runs if x["chosen"])
-    assert won["dream_reward"] == max(x["dream_reward"] for x in runs)
+    assert won["own_return"] == max(x["own_return"] for x in runs)
     assert r.evals[-1]["dream_reward"] == won["dream_reward"]
     for x in runs:
         assert (out / "restarts" / f"seed-{x['seed']}" / "last" / "meta.json").is_file()

@@ -28,7 +28,8 @@ follow `member` (the one saved with the policy and run beside it) and the other 
 
 **Restarts and the choice among them** (`AgentConfig.restarts`, `choose`): PPO's outcome
 varies widely from seed to seed, so several runs train and one is kept, judged in dreams
-alone (never the test pile). `own` keeps the run its own dream rates best; but a policy's
+alone (never the test pile), by the discounted return of each run's `best/` policy. `own`
+keeps the run its own dream rates best; but a policy's
 own dream rewards exactly the errors that policy learned to exploit. With an ensemble
 (`choose = others`) restart k trains beside member k mod K and is judged in the other
 members' dreams, which share the data but not those errors (`judge_in_every_dream`;
@@ -174,12 +175,14 @@ class AgentConfig:
     run's scores in `DIR/restarts.json`). One PPO seed's outcome varies widely (see
     AGENT_PRESETS["quick"])."""
     choose: str = "own"
-    """How the restarts' controller is chosen, in dreams alone: `own`, the highest dream
-    reward of each run's last evaluation, in the dream it trained in; `others` (needs a
-    `train-wm --ensemble K` world model, K ≥ 2), restart k trains beside member k mod K and
-    is judged in the other members' dreams by the discounted return (γ per agent step) of its
-    `best/` policy, driven by the runtime's rules with its own world model reading the
-    dreams' samples (`dream.drive.run_in_dream`, the dream test's rules). A policy's own
+    """How the restarts' controller is chosen, in dreams alone, each by the discounted
+    return (γ per agent step) of a run's `best/` policy: `own`, in the dream it trained in
+    (before this stop: the last evaluation's undiscounted dream reward, which picked a slow
+    6.9 t filling over quicker, better ones); `others` (needs a `train-wm --ensemble K`
+    world model, K ≥ 2), restart k trains beside member k mod K and is judged in the other
+    members' dreams. Each judge drives the policy by the runtime's rules with its own world
+    model reading the dreams' samples (`dream.drive.run_in_dream`, the dream test's rules,
+    `choose_dreams` dreams primed on the training fillings). A policy's own
     dream rewards the errors it learned to exploit; another member's does not share them.
     `all`: the same restarts, judged in every member's dream, its own included (every
     candidate then has the same judges). `fittest`: every restart trains beside the member
@@ -190,8 +193,8 @@ class AgentConfig:
     ensemble it did not, see the README). Either way `restarts.json` holds each restart's
     return in every member's dream."""
     choose_dreams: int = 64
-    """Dreams per judging member with `choose` others, all or fittest (primed on the
-    training fillings)."""
+    """Dreams per judging member of the choice among restarts (primed on the training
+    fillings)."""
     member: int = 0
     """Ensemble member (of a `train-wm --ensemble K` world model) the dreams follow and the
     controller runs beside and is saved with. Without a guard only that member is stepped."""
@@ -660,19 +663,18 @@ def _train_restarts(
              "best": savedmodel.read_json(r.directory / savedmodel.BEST / savedmodel.META,
                                           "the run's best/")["eval"]}
             for i, r in enumerate(results)]  # fmt: skip
-    if config.choose != "own":
-        # Every restart in every member's dream (its own included), so that both rules and
-        # the matrix behind them are on record.
-        by_member = judge_in_every_dream([r.directory for r in results], members, data, config)
-        for (_, sub, _), row, returns in zip(runs_args, runs, by_member, strict=True):
-            others = [x for j, x in enumerate(returns) if j != sub.member] or [float("nan")]
-            row |= {"member": sub.member, "returns_by_member": returns,
-                    "others_return": float(np.mean(others)),
-                    "all_return": float(np.mean(returns)),
-                    "fittest_return": returns[fittest] if fit else float("nan")}  # fmt: skip
-        key = f"{config.choose}_return"
-    else:
-        key = "dream_reward"
+    # Every restart in every member's dream (its own included), so that every rule and the
+    # matrix behind them are on record.
+    by_member = judge_in_every_dream([r.directory for r in results], members, data, config)
+    for (_, sub, _), row, returns in zip(runs_args, runs, by_member, strict=True):
+        row |= {"member": sub.member, "returns_by_member": returns,
+                "own_return": returns[sub.member], "all_return": float(np.mean(returns))}
+        if len(members) > 1:
+            row["others_return"] = float(np.mean([x for j, x in enumerate(returns)
+                                                  if j != sub.member]))
+        if fit:
+            row["fittest_return"] = returns[fittest]  # fmt: skip
+    key = f"{config.choose}_return"
     pick = max(range(len(runs)), key=lambda i: runs[i][key])
     won = results[pick]
     for entry in sorted(won.directory.iterdir()):  # each replaced whole, atomically
