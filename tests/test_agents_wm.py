@@ -344,6 +344,9 @@ def test_restarts_all_beside_the_fittest_member_and_judged_in_its_dream(data, en
     meta.write_text(json.dumps(doc))
     with pytest.raises(CheckpointError, match="meta.json.*free_rmse"):
         train_agent(broken, path, tmp_path / "agent-broken", config, progress=False)
+    with pytest.raises(ConfigError, match="'fittest' with restarts >= 2"):
+        train_agent(ensemble, path, tmp_path / "fittest-one", replace(config, restarts=1),
+                    progress=False)  # fmt: skip
 
 
 def test_select_by_the_other_members_dreams(data, ensemble):

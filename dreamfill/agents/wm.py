@@ -776,8 +776,8 @@ def train_agent(
         )
     if config.choose not in CHOICES or (config.choose != "own" and config.restarts < 2):
         raise ConfigError(
-            f"choose must be one of {CHOICES} ('others' and 'all' with restarts >= 2), got "
-            f"{config.choose!r} with restarts {config.restarts}"
+            f"choose must be one of {CHOICES} ('others', 'all' and 'fittest' with "
+            f"restarts >= 2), got {config.choose!r} with restarts {config.restarts}"
         )
     if config.restarts > 1:
         return _train_restarts(model_dir, data, out, config, resume, progress, jobs)
