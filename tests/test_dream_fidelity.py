@@ -75,7 +75,7 @@ def test_programs_cover_the_families_within_the_command_ranges():
 def test_a_tiny_counterfactual_run_replays_the_operator_exactly():
     """4 programs from 1 pile state: the field's first primed samples equal the operator's
     (same seeds), and the metrics are finite numbers from real runs of both."""
-    config = CounterfactualConfig(n_programs=4, n_states=1, dream_repeats=1, seed=3)
+    config = CounterfactualConfig(n_programs=4, n_states=1, dream_repeats=1, seed=3, floors=True)
     _, _, _, records = _operator_runs(config)
     rec = records[0]
     # a normaliser from the operator's own filling, so the untrained model's inputs are sane
@@ -100,3 +100,8 @@ def test_a_tiny_counterfactual_run_replays_the_operator_exactly():
     agg = raw["families"].index("aggressive")
     assert 0 < raw["field"]["time"][agg, 0] <= 22.5
     assert set(m["response"]) >= {"tilt +1", "throttle 1"}
+    # the floors: the field again under fresh noise (its primed samples differ from the
+    # first run's), and the dream at kappa = 0
+    again = m["floors"]["field_again"]
+    assert again["replay_max_gap"] > 0 and np.isfinite(again["mass"]["mae"])
+    assert np.isfinite(m["floors"]["dream_kappa_0"]["mass"]["mae"])

@@ -176,6 +176,11 @@ def register(app: typer.Typer) -> None:
         ),
         programs: int = typer.Option(200, help="--counterfactual: command programs"),
         states: int = typer.Option(4, help="--counterfactual: pile states per program"),
+        floors: bool = typer.Option(
+            False,
+            help="--counterfactual: also the field again with fresh noise (the most any model "
+            "can rank) and the dream at kappa = 0",
+        ),
     ) -> None:
         """Evaluate at horizons 1, 10, T (§6.1) and h = dream: RMSE per signal, final-mass
         MAPE, figures; with --counterfactual, the dream against the field under command
@@ -257,7 +262,9 @@ def register(app: typer.Typer) -> None:
             from dreamfill.worldmodel.checkpoint import load_ensemble
 
             members = load_ensemble(model, map_location=dev)
-            cf_config = CounterfactualConfig(n_programs=programs, n_states=states, seed=seed)
+            cf_config = CounterfactualConfig(
+                n_programs=programs, n_states=states, seed=seed, floors=floors
+            )
             cf, raw = run_counterfactual(
                 [c.model for c in members], members[0].normalizer, cf_config
             )

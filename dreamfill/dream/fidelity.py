@@ -103,6 +103,10 @@ class CounterfactualConfig:
     """Dreams per program and state (κ > 0 draws differ); their mean is compared."""
     seed: int = 0
     """Seeds the piles, the field's noise, the programs and the dream's draws."""
+    floors: bool = False
+    """Also measure where the dream's error comes from: the field run again on the same pile
+    states with the same commands and fresh noise (its rankings are the most any model can
+    reach), and the dream at κ = 0 (what sampling at κ costs or gains)."""
 
     def __post_init__(self) -> None:
         if self.n_programs < len(FAMILIES) or self.n_states < 1 or self.dream_repeats < 1:
@@ -211,10 +215,15 @@ def priming_from_records(records, normalizer: Normalizer, device) -> PrimingSet:
     )
 
 
-def run_field(machine, piles, seeds, records, programs, progress: bool = True):
+def run_field(machine, piles, seeds, records, programs, progress: bool = True, noise=None):
     """Every program from every pile state in the field: outcome arrays [P, S] and the
-    observations 1 s after the switch minus at the switch [P, S, 3] (RESPONSE_SIGNALS)."""
+    observations 1 s after the switch minus at the switch [P, S, 3] (RESPONSE_SIGNALS).
+
+    `noise`: other seeds for the machines (the same piles and commands, fresh sensor and
+    granular noise); the replay gap then measures how far that noise moves the primed samples.
+    """
     n_p, n_s = len(programs), len(records)
+    seeds = seeds if noise is None else noise
     ctrls = []
     for p in range(n_p):
         for rec in records:
@@ -424,6 +433,15 @@ def counterfactual(
     bar.update()
     bar.close()
     metrics = compare(field, dream, families)
+    if config.floors:
+        fresh = seed_sequences(config.seed + 0xF1E1D, config.n_states)
+        again, gap = run_field(machine, piles, seeds, records, programs, progress=False,
+                               noise=fresh)  # fmt: skip
+        cold = run_dream(models, normalizer, priming, programs, 0.0, 1, config.seed)
+        metrics["floors"] = {
+            "field_again": compare(field, again, families) | {"replay_max_gap": gap},
+            "dream_kappa_0": compare(field, cold, families),
+        }
     metrics["response"] = {
         name: {
             sig: {
@@ -477,6 +495,15 @@ def format_counterfactual(m: dict) -> str:
             f"  ensemble of {u['members']}: Spearman(disagreement, |mass error|) "
             f"{u['spearman_disagreement_vs_mass_error']:.3f}"
         )
+    for name, what in (("field_again", "the field again, fresh noise"),
+                       ("dream_kappa_0", "the dream at kappa = 0")):  # fmt: skip
+        if name in m.get("floors", {}):
+            v = m["floors"][name]
+            lines.append(
+                f"  {what}: mass Spearman {v['mass']['spearman']:.3f}, time Spearman "
+                f"{v['time']['spearman']:.3f}, filled/stuck disagreement "
+                f"{v['filled']['disagreement']:.1%}"
+            )
     lines.append("  command response over 1 s (field / dream):")
     for name, sigs in m["response"].items():
         cells = ", ".join(f"{s} {v['field']:+.3g} / {v['dream']:+.3g}" for s, v in sigs.items())
