@@ -83,13 +83,8 @@ def _world_model(preset: PipelinePreset, data: list[Path], out: Path, resume: bo
     kwargs = {"resume": resume, "source": " + ".join(map(str, data)),
               "extra": {"preset": str(preset.world_model)}}  # fmt: skip
     if preset.world_model_members > 1:
-        # Every member at once when there is more than one core: each runs on one torch
-        # thread, the cores time-share them, and none waits idle through a last round of one
-        # member (3 members on 2 cores, 3 epochs: 56 s against 72 s two at a time, the same
-        # members bit for bit).
-        members = preset.world_model_members
-        train_ensemble(fills, model_cfg, train_cfg, out, members,
-                       jobs=members if jobs > 1 else 1, **kwargs)  # fmt: skip
+        train_ensemble(fills, model_cfg, train_cfg, out, preset.world_model_members, jobs=jobs,
+                       **kwargs)  # fmt: skip
     else:
         train(fills, model_cfg, train_cfg, out, **kwargs)
     (out / "preset.toml").write_text(preset_toml(model_cfg, train_cfg))
