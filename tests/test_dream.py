@@ -551,3 +551,19 @@ def test_bf16_gates_keep_the_weights_to_16_bits():
             assert within.double().mean() < share_within
     with pytest.raises(ValueError, match="bfloat16 only"):
         GateLinear(weight, bias, torch.float32, split=True)
+
+
+def test_bf16_gates_fall_back_to_the_plain_multiply_where_onednn_cannot_pack(monkeypatch):
+    """On a CPU without AVX-512 BW/VL/DQ (or AVX-NE-CONVERT) oneDNN refuses to pack bf16
+    weights; the gates then take the plain bf16 multiply, with the same split weights."""
+    from dreamfill.worldmodel import rollout
+
+    gen = torch.Generator().manual_seed(1)
+    weight = 0.1 * torch.randn(64, 40, generator=gen)
+    bias = torch.randn(64, generator=gen)
+    x = torch.randn(16, 40, generator=gen)
+    monkeypatch.setattr(rollout, "onednn_bf16", lambda: False)
+    gates = rollout.GateLinear(weight, bias, torch.bfloat16)
+    assert gates.kind == "plain"
+    ref = x @ weight.T + bias
+    assert torch.allclose(gates(x).float(), ref, rtol=2e-2, atol=2e-2)

@@ -18,6 +18,7 @@ at h = T and h = dream is the dream's own rollout:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import numpy as np
@@ -60,6 +61,20 @@ def lstm_gates(gates: torch.Tensor, c: torch.Tensor, h_out: torch.Tensor) -> tor
     return c_next
 
 
+@functools.cache
+def onednn_bf16() -> bool:
+    """Whether this CPU takes oneDNN's packed bfloat16 linear (AVX-512 BW/VL/DQ or
+    AVX-NE-CONVERT; on an AVX2-only CPU such as many AMD EPYCs oneDNN refuses to pack the
+    weight, and the plain bf16 `F.linear` takes the same bf16 inputs and weights, slower)."""
+    if not torch.backends.mkldnn.is_available():
+        return False
+    try:
+        torch.ops.mkldnn._reorder_linear_weight(torch.zeros(8, 8, dtype=torch.bfloat16), 1)
+    except RuntimeError:
+        return False
+    return True
+
+
 class GateLinear:
     """x @ Wᵀ + b for the LSTM gates, with W packed once per batch size for the CPU's GEMM.
 
@@ -100,7 +115,7 @@ class GateLinear:
         cpu = weight.device.type == "cpu"
         if cpu and dtype == torch.float32 and hasattr(torch.ops.mkl, "_mkl_linear"):
             self.kind = "mkl"
-        elif cpu and dtype == torch.bfloat16 and torch.backends.mkldnn.is_available():
+        elif cpu and dtype == torch.bfloat16 and onednn_bf16():
             self.kind = "onednn"
         else:
             self.kind = "plain"
