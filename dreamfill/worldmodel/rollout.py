@@ -65,7 +65,8 @@ def lstm_gates(gates: torch.Tensor, c: torch.Tensor, h_out: torch.Tensor) -> tor
 def onednn_bf16() -> bool:
     """Whether this CPU takes oneDNN's packed bfloat16 linear (AVX-512 BW/VL/DQ or
     AVX-NE-CONVERT; on an AVX2-only CPU such as many AMD EPYCs oneDNN refuses to pack the
-    weight, and the plain bf16 `F.linear` takes the same bf16 inputs and weights, slower)."""
+    weight, and the plain bf16 `F.linear` takes the same bf16 inputs and weights, about 15×
+    slower than float32 there)."""
     if not torch.backends.mkldnn.is_available():
         return False
     try:
