@@ -215,15 +215,14 @@ def priming_from_records(records, normalizer: Normalizer, device) -> PrimingSet:
     )
 
 
-def run_field(machine, piles, seeds, records, programs, progress: bool = True, noise=None):
+def run_field(machine, piles, seeds, records, programs, progress: bool = True):
     """Every program from every pile state in the field: outcome arrays [P, S] and the
     observations 1 s after the switch minus at the switch [P, S, 3] (RESPONSE_SIGNALS).
 
-    `noise`: other seeds for the machines (the same piles and commands, fresh sensor and
-    granular noise); the replay gap then measures how far that noise moves the primed samples.
+    `seeds` are the machines' (those of `records` replay them exactly; others give fresh
+    sensor and granular noise, and the replay gap measures how far it moves the primed samples).
     """
     n_p, n_s = len(programs), len(records)
-    seeds = seeds if noise is None else noise
     ctrls = []
     for p in range(n_p):
         for rec in records:
@@ -435,8 +434,7 @@ def counterfactual(
     metrics = compare(field, dream, families)
     if config.floors:
         fresh = seed_sequences(config.seed + 0xF1E1D, config.n_states)
-        again, gap = run_field(machine, piles, seeds, records, programs, progress=False,
-                               noise=fresh)  # fmt: skip
+        again, gap = run_field(machine, piles, fresh, records, programs, progress=False)
         cold = run_dream(models, normalizer, priming, programs, 0.0, 1, config.seed)
         metrics["floors"] = {
             "field_again": compare(field, again, families) | {"replay_max_gap": gap},
