@@ -32,20 +32,34 @@ from dreamfill.experiments.stages import Stage, StageRun, run_stage
 from dreamfill.savedmodel import write_json_atomic
 
 
+def _in_processes(fn, args: list[tuple], jobs: int) -> None:
+    """fn(*a) for each a, `jobs` processes at a time (in this process when jobs is 1). The
+    calls are independent (each has its own seed), so the files are those of one after
+    another."""
+    if jobs > 1 and len(args) > 1:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(min(jobs, len(args)), mp_context=ctx) as pool:
+            for f in [pool.submit(fn, *a) for a in args]:
+                f.result()
+    else:
+        for a in args:
+            fn(*a)
+
+
+def _at_once(jobs: int, tasks: int) -> int:
+    """Processes for `tasks` torch trainings on `jobs` cores: one after another on one core,
+    else all at once. Each worker then gets max(1, threads // processes) torch threads, so on
+    two cores every training runs on one thread either way (the same numbers), and the OS
+    shares the cores among them: no core idles while the last one finishes alone (three
+    ensemble members two at a time took two members' time, all at once 1.5)."""
+    return 1 if jobs == 1 else max(jobs, tasks)
+
+
 def _worksite(configs, out: Path, jobs: int) -> None:
     from dreamfill.logs.worksite import simulate_worksite
 
     out.mkdir(parents=True, exist_ok=True)
-    if jobs > 1 and len(configs) > 1:
-        # Sessions are independent (each has its own seed): one process per session gives
-        # the same files as one after another.
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(min(jobs, len(configs)), mp_context=ctx) as pool:
-            for f in [pool.submit(simulate_worksite, c, out) for c in configs]:
-                f.result()
-    else:
-        for c in configs:
-            simulate_worksite(c, out)
+    _in_processes(simulate_worksite, [(c, out) for c in configs], jobs)
 
 
 def _label(worksite: Path, out: Path) -> None:
@@ -181,18 +195,18 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
         Stage("imitation", on_field(preset.imitation), [], [imi, side(imi)],
               lambda _: simulate_fills(preset.imitation, imi)),
         *([Stage("explore", on_field(preset.explore), [], [*explore, *map(side, explore)],
-                 lambda _: [simulate_fills(c, p)
-                            for c, p in zip(preset.explore, explore, strict=True)])]
+                 lambda _: _in_processes(simulate_fills, [(c, p, False) for c, p in zip(
+                     preset.explore, explore, strict=True)], jobs))]
           if explore else []),
         Stage("world_model", {"preset": preset.world_model, "model": model_cfg,
                               "train": train_cfg, **members}, [fills, *explore], [wm],
-              lambda resume: _world_model(preset, [fills, *explore], wm, resume, jobs),
+              lambda resume: _world_model(preset, [fills, *explore], wm, resume, _at_once(jobs, k)),
               checkpoint=wm / ("ensemble.json" if members else "last/meta.json")),
         Stage("eval_wm", EvalConfig(), [wm, val], [out / "eval_wm"],
               lambda _: _eval_wm(wm, val, out / "eval_wm")),
         Stage("wm_controller", on_field(preset.agent), [wm, fills], [agent],
               lambda resume: train_agent(wm, fills, agent, preset.agent, resume=resume,
-                                         jobs=jobs),
+                                         jobs=_at_once(jobs, preset.agent.restarts)),
               checkpoint=agent / "last" / "meta.json"),
         Stage("baseline", preset.il, [imi], [il], lambda _: train_il(imi, il, preset.il)),
         Stage("baseline_rl", on_field(preset.finetune), [il], [il_rl],
