@@ -218,6 +218,9 @@ def test_a_training_stage_killed_half_way_continues_from_its_checkpoint(tiny):
     again = run_pipeline(TINY, out, jobs=1, log=lambda *_: None)
     assert again["resumed"] == ["world_model"]
     assert not {"worksite", "label", "validation", "imitation"} - set(again["skipped"])
+    # its members had finished: the resumed run writes nothing (not even a TensorBoard event
+    # file), so the stages after it stay up to date
+    assert set(again["skipped"]) == set(again["timings"]) - {"world_model"}
     assert (out / STAMPS / "world_model.json").is_file()
     assert not (out / STAMPS / "world_model.started").exists()
 
@@ -268,3 +271,23 @@ def test_explore_sets_of_one_material_are_refused():
     bad = dataclasses.replace(TINY, explore=TINY.explore * 2)
     with pytest.raises(ConfigError, match="explore has two sets"):
         bad.check()
+
+
+def test_fills_sets_in_processes_are_those_of_one_after_another(tmp_path):
+    """The explore stage's sets in worker processes (`pipeline._in_processes`, jobs = 2)
+    write the same fillings as in this process one after another."""
+    import polars as pl
+
+    from dreamfill.experiments.pipeline import _in_processes
+    from dreamfill.logs.worksite import FillsConfig, simulate_fills
+
+    configs = [FillsConfig(machine="L576", operator="op-b", material=m, n=2, faces=2,
+                           site="explore", explore=1.0, dither=0.3)
+               for m in ("gravel-16-32", "sand-0-4")]  # fmt: skip
+    for jobs in (1, 2):
+        (tmp_path / str(jobs)).mkdir()
+        _in_processes(simulate_fills, [(c, tmp_path / str(jobs) / f"{c.material}.parquet", False)
+                                       for c in configs], jobs)  # fmt: skip
+    for c in configs:
+        one, two = (pl.read_parquet(tmp_path / j / f"{c.material}.parquet") for j in ("1", "2"))
+        assert one.height > 0 and one.equals(two)

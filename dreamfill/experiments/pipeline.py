@@ -47,12 +47,15 @@ def _in_processes(fn, args: list[tuple], jobs: int) -> None:
 
 
 def _at_once(jobs: int, tasks: int) -> int:
-    """Processes for `tasks` torch trainings on `jobs` cores: one after another on one core,
-    else all at once. Each worker then gets max(1, threads // processes) torch threads, so on
-    two cores every training runs on one thread either way (the same numbers), and the OS
-    shares the cores among them: no core idles while the last one finishes alone (three
-    ensemble members two at a time took two members' time, all at once 1.5)."""
-    return 1 if jobs == 1 else max(jobs, tasks)
+    """Processes for `tasks` torch trainings on `jobs` cores: `jobs` at a time when the
+    tasks fill them evenly, else all at once. Each worker gets max(1, threads // processes)
+    torch threads, so on two cores every training runs on one thread either way (the same
+    numbers). Sharing a core costs: on the 2-core AMD CPU three ensemble members all at once
+    took 606 s against 697 s two and then one (one core idle for the last), but four PPO
+    restarts all at once ran at about 56 episodes/s against 83 two at a time."""
+    if jobs == 1 or tasks % jobs == 0:
+        return jobs
+    return max(jobs, tasks)
 
 
 def _worksite(configs, out: Path, jobs: int) -> None:

@@ -433,6 +433,13 @@ def evaluate_nll(
     }
 
 
+FREE_RUN_BATCH = 256
+"""Held-out fillings per batch of the epoch's free runs: they step in Python, one model step at
+a time, so fewer and wider batches are what costs less (81 held-out fillings of the quick
+pipeline, 64 units, 1 thread: 0.41 s in one batch against 1.5 s in batches of 16, a sixth of
+an epoch; the RMSE agrees to about 1e-7 relative, the training is untouched)."""
+
+
 @torch.no_grad()
 def free_running_rmse(
     model: WorldModel, seqs: Sequences, batch_size: int, device: torch.device, d: Dist = Dist()
@@ -622,8 +629,10 @@ def train(
             model, device_ids=[dev.index] if dev.type == "cuda" else None
         )
 
+    stopped_early = loop["bad_epochs"] >= config.patience
+    finished = stopped_early or loop["epoch"] >= config.max_epochs
     writer = None
-    if d.main:
+    if d.main and not finished:  # a finished run resumed writes nothing (no new event file)
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(out / "tensorboard"), purge_step=loop["step"])
@@ -658,8 +667,6 @@ def train(
         except ValueError:  # not the main thread: signals stay with the caller
             pass
     done_batches, samples, t_start = 0, 0, time.perf_counter()
-    stopped_early = loop["bad_epochs"] >= config.patience
-    finished = stopped_early or loop["epoch"] >= config.max_epochs
     model.train()
     while not finished:
         epoch = loop["epoch"]
@@ -752,7 +759,7 @@ def train(
                 )
         bar.close()
         held_out = evaluate_nll(model, test_seqs, config.batch_size, dev, config.precision, d)
-        held_out["free_rmse"] = free_running_rmse(model, test_seqs, config.batch_size, dev, d)
+        held_out["free_rmse"] = free_running_rmse(model, test_seqs, FREE_RUN_BATCH, dev, d)
         loop["epoch"] += 1
         loop["batch"] = 0
         history.append({"epoch": loop["epoch"], "step": loop["step"], **held_out})
