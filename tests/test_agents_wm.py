@@ -429,6 +429,10 @@ def test_restarts_keep_the_run_the_dream_rates_best(data):
     won = next(x for x in runs if x["chosen"])
     assert won["own_return"] == max(x["own_return"] for x in runs)
     assert r.evals[-1]["dream_reward"] == won["dream_reward"]
+    margin = info["margin"]  # the lead over the runner-up, paired over the 3 judging dreams
+    runner = max((x for x in runs if not x["chosen"]), key=lambda x: x["own_return"])
+    assert margin["runner_up"] == runner["seed"] and margin["dreams"] == 3
+    assert margin["lead"] == pytest.approx(won["own_return"] - runner["own_return"])
     for x in runs:
         assert (out / "restarts" / f"seed-{x['seed']}" / "last" / "meta.json").is_file()
         evals = pl.read_csv(out / "restarts" / f"seed-{x['seed']}" / "eval.csv")
@@ -455,3 +459,22 @@ def test_restarts_keep_the_run_the_dream_rates_best(data):
         a, b = (torch.load(d / "restarts" / f"seed-{x['seed']}" / "last" / "policy.pt",
                            weights_only=True) for d in (out, side))  # fmt: skip
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_judge_margin_is_the_paired_lead_and_its_standard_error():
+    """Two runs judged in the same dreams: a lead the dreams agree on is separated even when
+    each run's returns spread widely; a lead inside the noise of the differences is not."""
+    from dreamfill.agents.wm import judge_margin
+
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0.3, 0.8, 64)  # what the dreams' fillings make of any policy
+    steady = [[base + 0.01], [base]]  # run 0 leads by 0.01 in every dream
+    m = judge_margin(steady, [[0], [0]], 0, [3, 4])
+    assert m["runner_up"] == 4 and m["lead"] == pytest.approx(0.01) and m["separated"]
+    assert m["standard_error"] == pytest.approx(0.0, abs=1e-12) and m["dreams"] == 64
+    noisy = [[base + 0.003 + rng.normal(0, 0.1, 64)], [base]]
+    m = judge_margin(noisy, [[0], [0]], 0, [3, 4])
+    assert m["standard_error"] == pytest.approx(0.1 / 8, rel=0.3) and not m["separated"]
+    # a score over two judges is the mean of their dreams' returns
+    two = [[base, base + 0.02], [base, base]]
+    assert judge_margin(two, [[0, 1], [0, 1]], 0, [0, 1])["lead"] == pytest.approx(0.01)

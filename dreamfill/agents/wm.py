@@ -665,7 +665,9 @@ def _train_restarts(
             for i, r in enumerate(results)]  # fmt: skip
     # Every restart in every member's dream (its own included), so that every rule and the
     # matrix behind them are on record.
-    by_member = judge_in_every_dream([r.directory for r in results], members, data, config)
+    dreams = judge_in_every_dream([r.directory for r in results], members, data, config,
+                                  per_dream=True)  # fmt: skip
+    by_member = [[float(a.mean()) for a in run] for run in dreams]
     for (_, sub, _), row, returns in zip(runs_args, runs, by_member, strict=True):
         row |= {"member": sub.member, "returns_by_member": returns,
                 "own_return": returns[sub.member], "all_return": float(np.mean(returns))}
@@ -687,6 +689,10 @@ def _train_restarts(
     for i, row in enumerate(runs):
         row["chosen"] = i == pick
     doc = {"select": key, "runs": runs}
+    if len(runs) > 1:
+        judges = [_judges(config.choose, sub.member, fittest, len(members))
+                  for _, sub, _ in runs_args]  # fmt: skip
+        doc["margin"] = judge_margin(dreams, judges, pick, [r["seed"] for r in runs])
     if fit:
         doc["fittest"] = {"member": fittest, "held_out_free_rmse": fit}
     savedmodel.write_json_atomic(out / "restarts.json", doc)
@@ -723,26 +729,63 @@ class MemberDreams:
             self.dreamers.append(dreamer)
             self.fills.append(rng.integers(len(dreamer.priming), size=config.choose_dreams))
 
-    def returns(self, controller: Any, members: list[int]) -> list[float]:
-        """The controller's mean discounted return in the dream of each of `members`."""
+    def dream_returns(self, controller: Any, members: list[int]) -> list[np.ndarray]:
+        """The controller's discounted return in each dream [choose_dreams] of each of
+        `members` (the same fillings and seed for every controller)."""
         from dreamfill.dream.drive import discounted_return, run_in_dream
 
         out = []
         for j in members:
             run = run_in_dream(controller, self.dreamers[j], self.fills[j], self.config.seed)
-            out.append(float(discounted_return(run, self.config.w1).mean()))
+            out.append(np.asarray(discounted_return(run, self.config.w1), dtype=np.float64))
         return out
+
+    def returns(self, controller: Any, members: list[int]) -> list[float]:
+        """The controller's mean discounted return in the dream of each of `members`."""
+        return [float(r.mean()) for r in self.dream_returns(controller, members)]
 
 
 def judge_in_every_dream(
-    runs: list[Path], members: list[Path], data: str | Path, config: AgentConfig
-) -> list[list[float]]:
+    runs: list[Path], members: list[Path], data: str | Path, config: AgentConfig,
+    per_dream: bool = False,
+) -> list[list[float]] | list[list[np.ndarray]]:  # fmt: skip
     """Each run's `best/` policy in every ensemble member's dream: [run][member] the mean
-    discounted return of `config.choose_dreams` dreams (`MemberDreams`)."""
+    discounted return of `config.choose_dreams` dreams (`MemberDreams`), or with `per_dream`
+    each dream's return [choose_dreams] (every run on the same fillings and seeds: paired)."""
     controllers = [load_wm_controller(run / savedmodel.BEST, config.device) for run in runs]
     judge = MemberDreams(members, data, config,
                          controllers[0].entry.ticks if config.shared_start else 0)  # fmt: skip
-    return [judge.returns(c, list(range(len(members)))) for c in controllers]
+    every = list(range(len(members)))
+    if per_dream:
+        return [judge.dream_returns(c, every) for c in controllers]
+    return [judge.returns(c, every) for c in controllers]
+
+
+def _judges(choose: str, own: int, fittest: int | None, k: int) -> list[int]:
+    """The members whose dreams score a restart beside member `own` under rule `choose`."""
+    if choose == "own":
+        return [own]
+    if choose == "fittest":
+        return [fittest]
+    return [j for j in range(k) if choose == "all" or j != own]
+
+
+def judge_margin(
+    dreams: list[list[np.ndarray]], judges: list[list[int]], pick: int, seeds: list[int]
+) -> dict:
+    """How far the chosen run is ahead of the runner-up in its judges' dreams: the mean over
+    the judging dreams of the paired difference of their returns (run i's score in dream d is
+    its mean return over the members `judges[i]` in that dream), and the difference's
+    standard error. `separated` is False when the lead is under two standard errors: the
+    judge could not tell the two apart, and the choice between them is a coin toss."""
+    scores = [np.mean([run[j] for j in js], axis=0) for run, js in zip(dreams, judges,
+                                                                      strict=True)]  # fmt: skip
+    runner = max((i for i in range(len(scores)) if i != pick), key=lambda i: scores[i].mean())
+    diff = scores[pick] - scores[runner]
+    se = float(diff.std(ddof=1) / np.sqrt(diff.size)) if diff.size > 1 else float("nan")
+    lead = float(diff.mean())
+    return {"runner_up": seeds[runner], "lead": lead, "standard_error": se,
+            "dreams": int(diff.size), "separated": bool(lead > 2 * se)}  # fmt: skip
 
 
 def train_agent(

@@ -105,7 +105,10 @@ def register(app: typer.Typer) -> None:
         out: Annotated[Path, typer.Option(help="run directory (the fixed layout)")],
         preset: Annotated[str, typer.Option(help="quick, paper or tiny")] = "quick",
         jobs: Annotated[
-            int, typer.Option(help="worksite sessions and world-model members at once (0: auto)")
+            int,
+            typer.Option(help="cores for worksite sessions, exploring sets, world-model members "
+                         "and PPO restarts side by side (1: one after another; 0: auto, up "
+                         "to 2)"),
         ] = 0,
     ) -> None:
         """Every stage from the worksite recordings to report.md and results.json; a rerun

@@ -305,16 +305,28 @@ class Dreamer(Rollout):
     def _ends(self, x, k, alive, done, marks, kp):
         """The cycle's ends of the live dreams after a model step, on x̂ as the cycle reads a
         machine's samples: the exit tilt angle (filled), no progress for STUCK_TIME (stuck),
-        the time limit. Returns (done, exited, stuck, limited, marks, kp)."""
-        lift, tilt, v = (x[:, self._ends_cols] * self._ends_std + self._ends_mean).unbind(1)
+        the time limit. Returns (done, ended: the dreams that ended at this step, marks, kp);
+        which end it was, `_which_end` reads afterwards from their frozen state."""
+        lift, tilt, v = self._decode_ends(x)
         old = marks.unbind(1)
         moved, *new = progress_step(*old, lift, tilt, v, DT)
         marks = torch.where(alive[:, None], torch.stack(new, 1), marks)
         kp = torch.where(alive & moved, k, kp)
-        exited = alive & (tilt >= THETA_TILT_EXIT)
-        stuck = alive & ~exited & (k - kp >= STUCK_STEPS)
-        limited = alive & ~exited & ~stuck & (k >= K_MAX)
-        return done | exited | stuck | limited, exited, stuck, limited, marks, kp
+        ended = alive & ((tilt >= THETA_TILT_EXIT) | (k - kp >= STUCK_STEPS) | (k >= K_MAX))
+        return done | ended, ended, marks, kp
+
+    def _decode_ends(self, x):
+        """θ_lift, θ_tilt [deg] and v [m/s] of x̂, what the cycle's ends read."""
+        return (x[:, self._ends_cols] * self._ends_std + self._ends_mean).unbind(1)
+
+    def _which_end(self, x, k, kp, done):
+        """(exited, stuck, limited) of the dreams that ended (`done`), in the cycle's order of
+        precedence. An ended dream is frozen (x̂, k and the progress step stay as they were),
+        so its state now is the one it ended in: one test at the end of an agent step gives
+        what testing at every model step gave, with fewer ops per step."""
+        exited = done & (self._decode_ends(x)[1] >= THETA_TILT_EXIT)
+        stuck = done & ~exited & (k - kp >= STUCK_STEPS)
+        return exited, stuck, done & ~exited & ~stuck & (k >= K_MAX)
 
     def _head_and_sample(self, h, x, m, k, done, marks, kp, u, eps):
         """MDN head on the new h, sampling at κ, freezing of ended dreams, end tests."""
@@ -348,7 +360,6 @@ class Dreamer(Rollout):
         inputs[:, hidden : hidden + MASS_INDEX] = x
         inputs[:, hidden + MASS_INDEX : -1] = (action - self._act_mean) / self._act_std
         done = torch.zeros(n, dtype=torch.bool, device=self.device)
-        exited, stuck, limited = done.clone(), done.clone(), done.clone()
         frozen = None
         for s in range(steps):
             u, eps = (noise.u[s], noise.eps[s]) if noise is not None else (None, None)
@@ -358,15 +369,12 @@ class Dreamer(Rollout):
             c = self.lstm_step(inputs, c)
             if frozen is not None:
                 h[frozen], c[frozen] = kept_h, kept_c
-            x, m, k, done, ex, st, lim, marks, kp = self._head(h, x, m, k, done, marks, kp, u, eps)
+            x, m, k, done, ended, marks, kp = self._head(h, x, m, k, done, marks, kp, u, eps)
             inputs[:, hidden : hidden + MASS_INDEX] = x
-            exited |= ex
-            stuck |= st
-            limited |= lim
-            if bool((ex | st | lim).any()):  # rare: index the ended dreams, do not mask all
+            if bool(ended.any()):  # rare: index the ended dreams, do not mask all
                 frozen = torch.nonzero(done)[:, 0]
         out = Dream(x, h.clone(), c, m, k, dream.member, dream.dx, dream.dm, marks, kp)
-        return out, exited, stuck, limited
+        return out, *self._which_end(x, k, kp, done)
 
     def _act_ensemble(
         self, dream: Dream, action: torch.Tensor, noise: Noise | None, steps: int
@@ -386,7 +394,6 @@ class Dreamer(Rollout):
             bufs.append(buf)
             cs.append(dream.c[:, j * hidden : (j + 1) * hidden])
         done = torch.zeros(n, dtype=torch.bool, device=self.device)
-        exited, stuck, limited = done.clone(), done.clone(), done.clone()
         dx = torch.zeros(n, device=self.device)
         dm = torch.zeros(n, device=self.device)
         for s in range(steps):
@@ -410,15 +417,12 @@ class Dreamer(Rollout):
             x = torch.where(alive[:, None], torch.stack(xs)[member, rows], x)
             m = torch.where(alive, torch.stack(ms)[member, rows], m)
             k = k + alive
-            done, ex, st, lim, marks, kp = self._ends(x, k, alive, done, marks, kp)
+            done, _, marks, kp = self._ends(x, k, alive, done, marks, kp)
             for buf in bufs:
                 buf[:, hidden : hidden + MASS_INDEX] = x
-            exited |= ex
-            stuck |= st
-            limited |= lim
         h = torch.cat([buf[:, :hidden] for buf in bufs], 1)
         out = Dream(x, h, torch.cat(cs, 1), m, k, member, dx, dm, marks, kp)
-        return out, exited, stuck, limited
+        return out, *self._which_end(x, k, kp, done)
 
     def check_finite(self, dream: Dream, fills: np.ndarray) -> None:
         """Raise DreamError if any dream holds NaN or inf (never hand garbage to the agent)."""

@@ -252,6 +252,15 @@ def write_report(results: dict, path: Path) -> None:
             lines += ["", f"Every restart trained in member {fit['member']}'s dream: its "
                       "free-running RMSE on the world model's own held-out fillings is the "
                       f"lowest (member 0 / 1 / …: {rmse} of the signals' std)."]  # fmt: skip
+        if "margin" in restarts:
+            mg = restarts["margin"]
+            verdict = ("ahead by more than two standard errors" if mg["separated"] else
+                       "**not separated** (under two standard errors: the choice between "
+                       "the two is a coin toss)")  # fmt: skip
+            lines += ["", f"The judge's margin: the chosen restart leads seed "
+                      f"{mg['runner_up']} by {mg['lead']:.4f} in discounted return (paired "
+                      f"over {mg['dreams']} dreams, standard error "
+                      f"{mg['standard_error']:.4f}): {verdict}."]  # fmt: skip
         lines.append("")
     lines += ["## Stage timings", "", "| stage | seconds | this run |", "|---|---|---|"]
     for name, sec in results["timings"].items():
