@@ -16,11 +16,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from dreamfill.experiments.report import describe_machine, machine_info
 
 HERE = Path(__file__).parent
 
@@ -154,9 +155,8 @@ def write_markdown(results, seconds, commands, pipeline: dict | None, quick: boo
     lines = [
         "# dreamfill benchmarks", "",
         f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}. Machine: "
-        f"{platform.platform()}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} logical CPUs; load average at the end {load[0]:.1f} / {load[1]:.1f} / "
-        f"{load[2]:.1f} (1 / 5 / 15 min).",
+        f"{describe_machine(machine_info())}; load average at the end {load[0]:.1f} / "
+        f"{load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min).",
         "",
         ("**Quick run** (`make bench QUICK=1`, `--quick`): fewer steps and repeats; the "
          "figures are noisier than a full `make bench`." if quick else

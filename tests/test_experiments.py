@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from dreamfill.errors import UserError
 from dreamfill.experiments.fieldtest import FieldTestConfig, field_test
@@ -47,6 +48,9 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
     )
     report = (out / "report.md").read_text()
     assert "ensemble members" in report
+    # the models, and so every controller figure, depend on the CPU's kernels: both name them
+    kernels = torch.backends.cpu.get_cpu_capability()
+    assert saved["machine"]["cpu_capability"] == kernels and f"kernels {kernels}" in report
     assert saved["agent"]["restarts"]["select"] == "fittest_return"
     assert "PPO restarts, the controller chosen by `fittest_return`" in report
     assert TINY.explore  # the exploring operators' stage runs too
@@ -55,6 +59,7 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
         assert "explore-" in json.dumps(wm_meta)  # the world model learnt from them
     choice = json.loads((out / "models/wm_controller/restarts.json").read_text())
     assert choice["select"] == "fittest_return" and len(choice["runs"]) == 2
+    assert choice["margin"]["dreams"] == TINY.agent.choose_dreams and "judge's margin" in report
     fit = [held_out_free_rmse(out / f"models/world_model/member-{k}") for k in range(2)]
     assert choice["fittest"] == {"member": int(np.argmin(fit)), "held_out_free_rmse": fit}
     assert {r["member"] for r in choice["runs"]} == {choice["fittest"]["member"]}

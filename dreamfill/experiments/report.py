@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import json
 import math
+import os
 import platform
 import time
 from pathlib import Path
@@ -32,6 +33,32 @@ TARGETS = {
     "wm_mass_ge_operator": "wm_controller's mean mass ≥ the operator's",
     "wm_mass_within_5pct_of_baseline_rl": "wm_controller's mean mass ≥ 95 % of baseline_rl's",
 }
+
+
+def machine_info() -> dict:
+    """The machine a result was measured on: the CPU by name, its logical CPUs and the vector
+    instructions PyTorch's kernels use on it (`AVX512`, `AVX2`, …). The trained models, and so
+    every controller figure, depend on the last: PyTorch takes other floating-point paths on
+    another CPU, as if with another seed."""
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")),
+                       cpu)  # fmt: skip
+    except OSError:
+        pass
+    return {"platform": platform.platform(), "processor": platform.processor(), "cpu": cpu,
+            "cpus": os.cpu_count(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "torch": torch.__version__, "python": platform.python_version()}  # fmt: skip
+
+
+def describe_machine(m: dict) -> str:
+    """One line naming the machine of `machine_info`."""
+    return (f"{m.get('cpu', m.get('processor', '?'))}, {m.get('cpus', '?')} logical CPUs, "
+            f"PyTorch {m.get('torch', '?')} kernels {m.get('cpu_capability', '?')}, "
+            f"{m['platform']}")  # fmt: skip
 
 
 def _read_json(path: Path) -> dict | None:
@@ -110,8 +137,7 @@ def collect(preset, out: Path, runs, total_seconds: float) -> dict:
         "preset": preset.name,
         "field_version": FIELD_VERSION,
         "config": dataclasses.asdict(preset),
-        "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                    "python": platform.python_version()},  # fmt: skip
+        "machine": machine_info(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "field_test": field,
         "dream_test": dream,
@@ -151,7 +177,7 @@ def priming(results: dict, material: str) -> str:
 def write_report(results: dict, path: Path) -> None:
     """report.md: headline table beside the paper, per-material tables, figures, timings."""
     lines = [f"# dreamfill pipeline report — preset `{results['preset']}`", "",
-             f"{results['date']}, {results['machine']['platform']}, field version "
+             f"{results['date']}, {describe_machine(results['machine'])}, field version "
              f"{results.get('field_version', '?')}.", ""]  # fmt: skip
     wm = results["world_model"]
     agent = results["agent"]
