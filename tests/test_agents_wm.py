@@ -344,9 +344,47 @@ def test_restarts_all_beside_the_fittest_member_and_judged_in_its_dream(data, en
     meta.write_text(json.dumps(doc))
     with pytest.raises(CheckpointError, match="meta.json.*free_rmse"):
         train_agent(broken, path, tmp_path / "agent-broken", config, progress=False)
-    with pytest.raises(ConfigError, match="'fittest' with restarts >= 2"):
+    with pytest.raises(ConfigError, match="'validated' with restarts >= 2"):
         train_agent(ensemble, path, tmp_path / "fittest-one", replace(config, restarts=1),
                     progress=False)  # fmt: skip
+
+
+def test_restarts_beside_the_member_whose_dream_weighs_the_validation_set_best(data, ensemble,
+                                                                             tmp_path):
+    """choose = validated: every restart trains beside the member whose h = dream final-mass
+    MAPE on the validation fillings is lowest (computed, not read from a log), judged in its
+    dream. Without a validation set, or with one that lacks a signal, a clear error."""
+    import polars as pl
+
+    from dreamfill.worldmodel.checkpoint import load_checkpoint
+    from dreamfill.worldmodel.evaluate import dream_mass_mape
+
+    root, path, fills = data
+    mape = []
+    for k in range(2):
+        ckpt = load_checkpoint(ensemble / f"member-{k}")
+        mape.append(dream_mass_mape(ckpt.model, ckpt.normalizer, fills, str(path)))
+    assert mape[0] != mape[1] and all(0 < x < 1e4 for x in mape)
+    best = int(np.argmin(mape))
+    out = tmp_path / "agent-validated"
+    config = AgentConfig(episodes=2, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
+                         field_fillings=0, restarts=2, choose="validated", choose_dreams=3,
+                         seed=3)  # fmt: skip
+    train_agent(ensemble, path, out, config, progress=False, validation=path)
+    info = json.loads((out / "restarts.json").read_text())
+    assert info["select"] == "validated_return"
+    assert info["fittest"] == {"member": best, "validation_mass_mape_hdream": mape}
+    for x in info["runs"]:
+        assert x["member"] == best and x["validated_return"] == x["returns_by_member"][best]
+    assert info["margin"]["dreams"] == 3
+    with pytest.raises(ConfigError, match="--validation"):
+        train_agent(ensemble, path, tmp_path / "no-validation", config, progress=False)
+    bad = tmp_path / "no-force.parquet"
+    pl.read_parquet(path).drop("f_lift").write_parquet(bad)
+    with pytest.raises(CheckpointError, match="f_lift"):
+        train_agent(ensemble, path, tmp_path / "bad-validation", config, progress=False,
+                    validation=bad)  # fmt: skip
+    assert not (tmp_path / "bad-validation" / "restarts").exists()  # refused before training
 
 
 def test_select_by_the_other_members_dreams(data, ensemble):

@@ -13,7 +13,6 @@ from dreamfill.experiments.pipeline import run_pipeline
 from dreamfill.experiments.presets import PIPELINE_PRESETS, QUICK, TINY
 from dreamfill.experiments.stages import STAMPS, Stage, run_stage
 from dreamfill.field import MACHINES, MATERIALS
-from dreamfill.worldmodel.checkpoint import held_out_free_rmse
 
 CONTROLLERS = ("operator", "baseline", "baseline_rl", "wm_controller")
 
@@ -51,17 +50,20 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
     # the models, and so every controller figure, depend on the CPU's kernels: both name them
     kernels = torch.backends.cpu.get_cpu_capability()
     assert saved["machine"]["cpu_capability"] == kernels and f"kernels {kernels}" in report
-    assert saved["agent"]["restarts"]["select"] == "fittest_return"
-    assert "PPO restarts, the controller chosen by `fittest_return`" in report
+    assert saved["agent"]["restarts"]["select"] == "validated_return"
+    assert "PPO restarts, the controller chosen by `validated_return`" in report
     assert TINY.explore  # the exploring operators' stage runs too
     for k in range(TINY.world_model_members):  # an ensemble, as quick's
         wm_meta = json.loads((out / f"models/world_model/member-{k}/best/meta.json").read_text())
         assert "explore-" in json.dumps(wm_meta)  # the world model learnt from them
     choice = json.loads((out / "models/wm_controller/restarts.json").read_text())
-    assert choice["select"] == "fittest_return" and len(choice["runs"]) == 2
+    assert choice["select"] == "validated_return" and len(choice["runs"]) == 2
     assert choice["margin"]["dreams"] == TINY.agent.choose_dreams and "judge's margin" in report
-    fit = [held_out_free_rmse(out / f"models/world_model/member-{k}") for k in range(2)]
-    assert choice["fittest"] == {"member": int(np.argmin(fit)), "held_out_free_rmse": fit}
+    # the member whose dream weighs the validation set best, as eval-wm measured each member
+    evaluated = json.loads((out / "eval_wm" / "metrics.json").read_text())["members"]
+    fit = [e["mass_mape_hdream"] for e in evaluated]
+    assert choice["fittest"] == {"member": int(np.argmin(fit)), "validation_mass_mape_hdream": fit}
+    assert f"{fit[0]:.2f} / {fit[1]:.2f} %" in report
     assert {r["member"] for r in choice["runs"]} == {choice["fittest"]["member"]}
     assert set(saved["timings"]) >= {"worksite", "label", "explore", "world_model", "wm_controller",
                                      "baseline", "baseline_rl", "field_test_gravel-0-64",

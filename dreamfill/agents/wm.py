@@ -35,8 +35,10 @@ own dream rewards exactly the errors that policy learned to exploit. With an ens
 members' dreams, which share the data but not those errors (`judge_in_every_dream`;
 `all` averages over every member, its own included). `fittest` trains every restart beside
 the member whose free-running rollouts fit the world model's own held-out fillings best and
-judges them in its dream (the quick preset's; the README's "Which dream to train and choose
-in" has the numbers for and against each rule).
+judges them in its dream; `validated` does the same beside the member whose dream's final
+mass errs least on a validation set's fillings (`train_agent(validation=...)`, the quick
+preset's; the README's "Which dream to train and choose in" has the numbers for and against
+each rule).
 
 **Evaluation.** Every `eval_every` episodes a separate batch of dreams runs the policy without
 exploration noise (the mean action) for one episode each (mean reward, predicted mass, loading
@@ -190,7 +192,11 @@ class AgentConfig:
     its best/ epoch, `worldmodel.checkpoint.held_out_free_rmse`: no field and no test pile)
     and is judged by its discounted return in that member's dream (on the demo's ensemble
     only the fittest member ranked twelve PPO policies as the field does; on a second
-    ensemble it did not, see the README). Either way `restarts.json` holds each restart's
+    ensemble it did not, see the README). `validated`: the same, beside the member whose
+    dream predicts the final mass of the validation set's fillings best (h = dream MAPE,
+    `worldmodel.evaluate.dream_mass_mape`; recordings, not the field): the reward the agent
+    maximises is that prediction, and the signals' free-running fit did not tell which
+    member's mass head would be exploited. Either way `restarts.json` holds each restart's
     return in every member's dream."""
     choose_dreams: int = 64
     """Dreams per judging member of the choice among restarts (primed on the training
@@ -597,14 +603,42 @@ RESTARTS = "restarts"
 """Subdirectory of the restarts' own runs (`AgentConfig.restarts`)."""
 
 
-CHOICES = ("own", "others", "all", "fittest")
+CHOICES = ("own", "others", "all", "fittest", "validated")
+ONE_MEMBER = ("fittest", "validated")
+"""The choices that train every restart beside one member, picked by its fit (`member_fit`)."""
 SELECT_KEYS = {"dream": "dream_reward", "field": "field_reward", "others": "others_return"}
 """`AgentConfig.select` → the evaluation column that picks `best/`."""
 
 
+def member_fit(
+    choose: str, members: list[Path], validation: str | Path | None
+) -> dict | None:
+    """How well each member fits, by the measure `choose` picks the member with (lowest wins):
+    {"member": k, "<measure>": [per member]} for `fittest` (held_out_free_rmse, from the
+    training's own log) and `validated` (validation_mass_mape_hdream, on `validation`'s
+    fillings); None for the other choices."""
+    if choose == "fittest":
+        name, values = "held_out_free_rmse", [held_out_free_rmse(m) for m in members]
+    elif choose == "validated":
+        from dreamfill.worldmodel.checkpoint import check_data_signals
+        from dreamfill.worldmodel.evaluate import dream_mass_mape
+
+        if validation is None:
+            raise ConfigError("choose 'validated' needs a validation set (--validation FILE)")
+        values = []
+        for m in members:
+            ckpt = load_checkpoint(m)
+            fills = check_data_signals(ckpt, validation)
+            values.append(dream_mass_mape(ckpt.model, ckpt.normalizer, fills, str(validation)))
+        name = "validation_mass_mape_hdream"
+    else:
+        return None
+    return {"member": int(np.argmin(values)), name: values}
+
+
 def _train_restarts(
     model_dir: str | Path, data: str | Path, out: Path, config: AgentConfig, resume: bool,
-    progress: bool, jobs: int = 1,
+    progress: bool, jobs: int = 1, validation: str | Path | None = None,
 ) -> AgentResult:  # fmt: skip
     """`config.restarts` PPO runs; the one `config.choose` rates best becomes `out`'s
     controller. The runs go one after another, or `jobs` at a time in processes that share
@@ -618,8 +652,8 @@ def _train_restarts(
             f"members' dreams, but it holds {len(members)} world model (train-wm --ensemble K, "
             "K >= 2)"
         )
-    fit = [held_out_free_rmse(m) for m in members] if config.choose == "fittest" else []
-    fittest = int(np.argmin(fit)) if fit else None
+    fit = member_fit(config.choose, members, validation)
+    fittest = fit["member"] if fit else None
     if not resume and out.exists() and any(out.iterdir()):
         raise CheckpointError(f"{out}: exists and is not empty; pick another --out or --resume")
     runs_args = []
@@ -628,7 +662,8 @@ def _train_restarts(
         again = resume and (run / savedmodel.LAST / savedmodel.META).is_file()
         if not again and run.exists():
             shutil.rmtree(run)  # killed before its first checkpoint: start it again
-        member = {"own": config.member, "fittest": fittest}.get(config.choose, k % len(members))
+        member = (config.member if config.choose == "own" else fittest if fit else
+                  k % len(members))  # fmt: skip
         sub = replace(config, seed=config.seed + k, restarts=1, choose="own", member=member)
         runs_args.append((run, sub, again))
     jobs = max(1, min(jobs, config.restarts))
@@ -675,7 +710,7 @@ def _train_restarts(
             row["others_return"] = float(np.mean([x for j, x in enumerate(returns)
                                                   if j != sub.member]))
         if fit:
-            row["fittest_return"] = returns[fittest]  # fmt: skip
+            row[f"{config.choose}_return"] = returns[fittest]  # fmt: skip
     key = f"{config.choose}_return"
     pick = max(range(len(runs)), key=lambda i: runs[i][key])
     won = results[pick]
@@ -694,7 +729,7 @@ def _train_restarts(
                   for _, sub, _ in runs_args]  # fmt: skip
         doc["margin"] = judge_margin(dreams, judges, pick, [r["seed"] for r in runs])
     if fit:
-        doc["fittest"] = {"member": fittest, "held_out_free_rmse": fit}
+        doc["fittest"] = fit
     savedmodel.write_json_atomic(out / "restarts.json", doc)
     seconds = time.perf_counter() - t_start
     return AgentResult(out, won.episodes, won.timesteps, seconds, won.timing, won.evals)
@@ -765,7 +800,7 @@ def _judges(choose: str, own: int, fittest: int | None, k: int) -> list[int]:
     """The members whose dreams score a restart beside member `own` under rule `choose`."""
     if choose == "own":
         return [own]
-    if choose == "fittest":
+    if choose in ONE_MEMBER:
         return [fittest]
     return [j for j in range(k) if choose == "all" or j != own]
 
@@ -797,11 +832,13 @@ def train_agent(
     progress: bool = True,
     jobs: int = 1,
     report: Callable[[int], None] | None = None,
+    validation: str | Path | None = None,
 ) -> AgentResult:
     """Train the wm_controller with PPO in the dream; see the module docstring. With
     `config.restarts > 1`, `jobs` restarts run at a time (`_train_restarts`). `report` is
     called with the episodes done (those of a resumed run first, then each dream step's): a
-    parent process's progress bar."""
+    parent process's progress bar. `validation`: the fills file `choose = "validated"` scores
+    the members on."""
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecEnvWrapper
     from tqdm import tqdm
@@ -819,11 +856,11 @@ def train_agent(
         )
     if config.choose not in CHOICES or (config.choose != "own" and config.restarts < 2):
         raise ConfigError(
-            f"choose must be one of {CHOICES} ('others', 'all' and 'fittest' with "
+            f"choose must be one of {CHOICES} ('others', 'all', 'fittest' and 'validated' with "
             f"restarts >= 2), got {config.choose!r} with restarts {config.restarts}"
         )
     if config.restarts > 1:
-        return _train_restarts(model_dir, data, out, config, resume, progress, jobs)
+        return _train_restarts(model_dir, data, out, config, resume, progress, jobs, validation)
     if resume and (out / RESTARTS).is_dir():
         raise ConfigError(
             f"{out}: holds the runs of {len(list((out / RESTARTS).iterdir()))} PPO restarts "

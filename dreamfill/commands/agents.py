@@ -78,8 +78,14 @@ def register(app: typer.Typer) -> None:
             typer.Option(help="restarts judged in their own dream (own) or, restart k beside "
                               "ensemble member k, in the other members' dreams (others) or in "
                               "every member's (all); or all beside, and judged in, the member "
-                              "that fits its held-out fillings best (fittest)"),
+                              "that fits its held-out fillings best (fittest) or whose dream "
+                              "predicts --validation's final masses best (validated)"),
         ] = "own",
+        validation: Annotated[
+            Path | None,
+            typer.Option(help="fills file (e.g. the validation set) that --choose validated "
+                              "scores the ensemble members on"),
+        ] = None,
         member: Annotated[
             int, typer.Option(help="ensemble member the dreams follow and the policy runs beside")
         ] = 0,
@@ -100,7 +106,8 @@ def register(app: typer.Typer) -> None:
                              guard_threshold=guard_threshold, shared_start=shared_start,
                              init_command=init_command, select=select,
                              restarts=restarts, choose=choose, member=member)  # fmt: skip
-        r = train_agent(model, data, out, config, resume=resume, jobs=jobs)
+        r = train_agent(model, data, out, config, resume=resume, jobs=jobs,
+                        validation=validation)
         t = r.timing
         last = r.evals[-1] if r.evals else {}
         typer.echo(

@@ -186,10 +186,9 @@ def register(app: typer.Typer) -> None:
         MAPE, figures; with --counterfactual, the dream against the field under command
         programs (Spearman of mass and loading time, filled/stuck disagreement, command
         response)."""
-        import polars as pl
         import torch
 
-        from dreamfill.dataset import Sequences, filter_fills
+        from dreamfill.dataset import Sequences
         from dreamfill.worldmodel.checkpoint import check_data_signals, load_checkpoint
         from dreamfill.worldmodel.evaluate import (
             TARGET_MAPE_PAPER,
@@ -202,6 +201,7 @@ def register(app: typer.Typer) -> None:
             plot_horizons,
             plot_mass,
             rollouts,
+            scorable,
         )
         from dreamfill.worldmodel.train import resolve_device
 
@@ -213,14 +213,11 @@ def register(app: typer.Typer) -> None:
             raise UserError(f"{metrics_path}: already exists; pass --overwrite to replace it")
         dev = resolve_device(device)
         ckpt = load_checkpoint(model, map_location=dev)
-        fills = check_data_signals(ckpt, data)
-        if filter_:
-            fills, report = filter_fills(fills)
+        fills, report, short = scorable(check_data_signals(ckpt, data), filter_)
+        if report is not None:
             typer.echo(report.summary())
-        short = fills.group_by("fill_id").len().filter(pl.col("len") < WARMUP + 2)["fill_id"]
-        if short.len():
-            typer.echo(f"skipping {short.len()} fillings shorter than {WARMUP + 2} samples")
-            fills = fills.filter(~pl.col("fill_id").is_in(short.implode()))
+        if short:
+            typer.echo(f"skipping {short} fillings shorter than {WARMUP + 2} samples")
         if fills.height == 0:
             raise UserError(f"{data}: no filling left to evaluate")
         seqs = Sequences(fills, ckpt.normalizer)

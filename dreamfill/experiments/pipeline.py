@@ -110,27 +110,23 @@ def _world_model(preset: PipelinePreset, data: list[Path], out: Path, resume: bo
 def _eval_wm(model: Path, data: Path, out: Path) -> None:
     """eval-wm's horizons and mass MAPE (no counterfactual) on the validation set; of an
     ensemble, member 0's, with every member's mass MAPE and h = dream errors in `members`."""
-    import polars as pl
     import torch
 
-    from dreamfill.dataset import Sequences, filter_fills
+    from dreamfill.dataset import Sequences
     from dreamfill.worldmodel.checkpoint import check_data_signals, load_checkpoint, world_members
     from dreamfill.worldmodel.evaluate import (
-        WARMUP,
         EvalConfig,
         metrics,
         plot_horizons,
         plot_mass,
         rollouts,
+        scorable,
     )
 
     members = []
     for k, member in enumerate(world_members(model)):
         ckpt = load_checkpoint(member)
-        fills, _ = filter_fills(check_data_signals(ckpt, data))
-        short = fills.group_by("fill_id").len().filter(pl.col("len") < WARMUP + 2)["fill_id"]
-        fills = fills.filter(~pl.col("fill_id").is_in(short.implode()))
-        seqs = Sequences(fills, ckpt.normalizer)
+        seqs = Sequences(scorable(check_data_signals(ckpt, data))[0], ckpt.normalizer)
         with torch.inference_mode():
             result = rollouts(ckpt.model, seqs, EvalConfig())
         m = metrics(seqs, result)
@@ -183,6 +179,7 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
     # The key of one world model stays what it was before ensembles (its stamp stays valid).
     k = preset.world_model_members
     members = {"members": k} if k > 1 else {}
+    validated = [val] if preset.agent.choose == "validated" else []  # what picks the member
 
     def on_field(config):
         """The key of a stage that runs the field holds the field's version: a new field
@@ -207,9 +204,10 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
               checkpoint=wm / ("ensemble.json" if members else "last/meta.json")),
         Stage("eval_wm", EvalConfig(), [wm, val], [out / "eval_wm"],
               lambda _: _eval_wm(wm, val, out / "eval_wm")),
-        Stage("wm_controller", on_field(preset.agent), [wm, fills], [agent],
+        Stage("wm_controller", on_field(preset.agent), [wm, fills, *validated], [agent],
               lambda resume: train_agent(wm, fills, agent, preset.agent, resume=resume,
-                                         jobs=_at_once(jobs, preset.agent.restarts)),
+                                         jobs=_at_once(jobs, preset.agent.restarts),
+                                         validation=val),
               checkpoint=agent / "last" / "meta.json"),
         Stage("baseline", preset.il, [imi], [il], lambda _: train_il(imi, il, preset.il)),
         Stage("baseline_rl", on_field(preset.finetune), [il], [il_rl],

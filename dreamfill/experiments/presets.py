@@ -103,7 +103,7 @@ TINY = PipelinePreset(
     world_model_epochs=1,
     world_model_members=2,
     agent=AgentConfig(episodes=16, n_envs=4, n_steps=32, eval_every=16, eval_dreams=4,
-                      field_fillings=1, restarts=2, choose="fittest",
+                      field_fillings=1, restarts=2, choose="validated",
                       choose_dreams=4),  # fmt: skip
     validation=FillsConfig(machine="validation", operator="op-v", material=TEST_MATERIAL, n=4,
                            faces=2),  # fmt: skip
@@ -125,13 +125,14 @@ QUICK = PipelinePreset(
     explore=explore_sets(),
     world_model="dream",
     world_model_members=3,
-    agent=replace(AGENT_PRESETS["quick"], choose="fittest"),
+    agent=replace(AGENT_PRESETS["quick"], choose="validated"),
 )
 """`make demo`: ~1 000 recorded fillings and 600 of exploring operators with dithered
 commands, the 64-unit residual world model (`dream`) as a 3-member ensemble, PPO (Table 1) for
 10 000 dream episodes from the operators' median command, four seeds, two at a time, all in
-the dream of the member that fits its held-out fillings best, and the one that member's dream
-rates best (`AgentConfig.choose`), 10 trials on three materials."""
+the dream of the member whose dream predicts the validation set's final masses best, and the
+one that member's dream rates best (`AgentConfig.choose = "validated"`), 10 trials on three
+materials."""
 
 PAPER = PipelinePreset(
     name="paper",

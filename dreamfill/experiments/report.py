@@ -272,12 +272,17 @@ def write_report(results: dict, path: Path) -> None:
                 f"| {by_member} "
                 f"| {_f(best.get('field_mass'))} kg, {_f(best.get('field_loading_time'), '{:.2f}')}"
                 f" s | {'**yes**' if r.get('chosen') else ''} |")
-        if "fittest" in restarts:
-            fit = restarts["fittest"]
+        fit = restarts.get("fittest", {})
+        if "held_out_free_rmse" in fit:
             rmse = " / ".join(f"{x:.3f}" for x in fit["held_out_free_rmse"])
             lines += ["", f"Every restart trained in member {fit['member']}'s dream: its "
                       "free-running RMSE on the world model's own held-out fillings is the "
                       f"lowest (member 0 / 1 / …: {rmse} of the signals' std)."]  # fmt: skip
+        if "validation_mass_mape_hdream" in fit:
+            mape = " / ".join(f"{x:.2f}" for x in fit["validation_mass_mape_hdream"])
+            lines += ["", f"Every restart trained in member {fit['member']}'s dream: its "
+                      "final-mass error at h = dream on the validation set is the lowest "
+                      f"(MAPE, member 0 / 1 / …: {mape} %)."]  # fmt: skip
         if "margin" in restarts:
             mg = restarts["margin"]
             verdict = ("ahead by more than two standard errors" if mg["separated"] else

@@ -14,10 +14,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import polars as pl
 import torch
 from tqdm import tqdm
 
-from dreamfill.dataset import Batch, Sequences
+from dreamfill.dataset import Batch, FilterReport, Sequences, filter_fills
+from dreamfill.errors import LogError
 from dreamfill.signals import OBSERVATIONS, UNITS, prime_length
 from dreamfill.worldmodel.model import MASS_INDEX, WorldModel
 from dreamfill.worldmodel.rollout import Rollout
@@ -203,6 +205,34 @@ def free_running_errors(
         count += int(scored.sum())
     model.train(was_training)
     return sq, count
+
+
+def scorable(
+    fills: pl.DataFrame, filter_: bool = True
+) -> tuple[pl.DataFrame, FilterReport | None, int]:
+    """The fillings eval-wm scores: after the paper's filter (§5.1, with `filter_`), those
+    long enough to be scored after WARMUP. Returns (fillings, the filter's report or None,
+    number dropped as too short)."""
+    report = None
+    if filter_:
+        fills, report = filter_fills(fills)
+    short = fills.group_by("fill_id").len().filter(pl.col("len") < WARMUP + 2)["fill_id"]
+    if short.len():
+        fills = fills.filter(~pl.col("fill_id").is_in(short.implode()))
+    return fills, report, short.len()
+
+
+def dream_mass_mape(model: WorldModel, normalizer, fills: pl.DataFrame, name: str) -> float:
+    """Final-mass MAPE [%] at h = dream (primed on the first 10 %, then on its own under the
+    recorded commands, κ = 0) over the scorable fillings of `fills` (read from `name`): how
+    far from the weighed mass the dream's reward would be for fillings it never saw."""
+    fills = scorable(fills)[0]
+    if fills.height == 0:
+        raise LogError(f"{name}: no filling left to score after the §5.1 filter")
+    seqs = Sequences(fills, normalizer)
+    with torch.inference_mode():
+        result = rollouts(model, seqs, EvalConfig(), progress=False)
+    return metrics(seqs, result)["mass"]["mape_hdream"]
 
 
 def metrics(seqs: Sequences, result: dict, preset_target_mape: float | None = None) -> dict:
