@@ -37,8 +37,8 @@ members' dreams, which share the data but not those errors (`judge_in_every_drea
 the member whose free-running rollouts fit the world model's own held-out fillings best and
 judges them in its dream; `validated` does the same beside the member whose dream's final
 mass errs least on a validation set's fillings (`train_agent(validation=...)`, the quick
-preset's; the README's "Which dream to train and choose in" has the numbers for and against
-each rule).
+preset's; the README's "Which member's dream" and "Which dream to train and choose in" have
+the numbers for and against each rule).
 
 **Evaluation.** Every `eval_every` episodes a separate batch of dreams runs the policy without
 exploration noise (the mean action) for one episode each (mean reward, predicted mass, loading
