@@ -110,26 +110,14 @@ def _world_model(preset: PipelinePreset, data: list[Path], out: Path, resume: bo
 def _eval_wm(model: Path, data: Path, out: Path) -> None:
     """eval-wm's horizons and mass MAPE (no counterfactual) on the validation set; of an
     ensemble, member 0's, with every member's mass MAPE and h = dream errors in `members`."""
-    import torch
-
-    from dreamfill.dataset import Sequences
     from dreamfill.worldmodel.checkpoint import check_data_signals, load_checkpoint, world_members
-    from dreamfill.worldmodel.evaluate import (
-        EvalConfig,
-        metrics,
-        plot_horizons,
-        plot_mass,
-        rollouts,
-        scorable,
-    )
+    from dreamfill.worldmodel.evaluate import evaluate, plot_horizons, plot_mass
 
     members = []
     for k, member in enumerate(world_members(model)):
         ckpt = load_checkpoint(member)
-        seqs = Sequences(scorable(check_data_signals(ckpt, data))[0], ckpt.normalizer)
-        with torch.inference_mode():
-            result = rollouts(ckpt.model, seqs, EvalConfig())
-        m = metrics(seqs, result)
+        seqs, result, m = evaluate(ckpt.model, ckpt.normalizer, check_data_signals(ckpt, data),
+                                   str(data))  # fmt: skip
         members.append({"member": k, "mass_mape": m["mass"]["mape"],
                         "mass_mape_hdream": m["mass"]["mape_hdream"],
                         "rmse_rel_hdream": m["horizons"]["dream"]["rmse_rel"]})  # fmt: skip

@@ -222,17 +222,26 @@ def scorable(
     return fills, report, short.len()
 
 
-def dream_mass_mape(model: WorldModel, normalizer, fills: pl.DataFrame, name: str) -> float:
-    """Final-mass MAPE [%] at h = dream (primed on the first 10 %, then on its own under the
-    recorded commands, κ = 0) over the scorable fillings of `fills` (read from `name`): how
-    far from the weighed mass the dream's reward would be for fillings it never saw."""
+def evaluate(
+    model: WorldModel, normalizer, fills: pl.DataFrame, name: str
+) -> tuple[Sequences, dict, dict]:
+    """eval-wm without its figures: the scorable fillings of `fills` (read from `name`, the
+    paper's filter applied), their rollouts at every horizon (κ = 0) and their metrics.
+    Returns (sequences, rollouts, metrics)."""
     fills = scorable(fills)[0]
     if fills.height == 0:
         raise LogError(f"{name}: no filling left to score after the §5.1 filter")
     seqs = Sequences(fills, normalizer)
     with torch.inference_mode():
         result = rollouts(model, seqs, EvalConfig(), progress=False)
-    return metrics(seqs, result)["mass"]["mape_hdream"]
+    return seqs, result, metrics(seqs, result)
+
+
+def dream_mass_mape(model: WorldModel, normalizer, fills: pl.DataFrame, name: str) -> float:
+    """Final-mass MAPE [%] at h = dream (primed on the first 10 %, then on its own under the
+    recorded commands, κ = 0) over the scorable fillings of `fills` (read from `name`): how
+    far from the weighed mass the dream's reward would be for fillings it never saw."""
+    return evaluate(model, normalizer, fills, name)[2]["mass"]["mape_hdream"]
 
 
 def metrics(seqs: Sequences, result: dict, preset_target_mape: float | None = None) -> dict:
