@@ -1,15 +1,17 @@
 """Draws of a pipeline recipe: its training seeds varied on one run's data, per member rule.
 
     python benchmarks/recipe_draws.py --run runs/demo --seeds 1 2 --choose fittest validated \
-        --out runs/draws [--preset quick] [--json out.json]
+        --out runs/draws [--preset quick] [--json out.json] [--train dream_mass=1.0 ...] \
+        [--agent 'reward_mass="mean"' ...] [--explore 200]
 
 What one `make demo` measures is one draw: the world model's and PPO's seeds decide which
 member's dream PPO trains in and what it learns to exploit there. For each seed S and rule R
 this copies `--run`'s recordings, validation and imitation sets and baselines (the stages
 that do not depend on those seeds) into `OUT/seed-S-R/` and runs the rest of the pipeline:
 the world model with seed 10·S (its members 10·S … 10·S + K − 1, from a TOML preset on the
-preset's world model), PPO restarts with seeds 100·S …, chosen by `--choose R`, and the field
-and dream tests. The world model of a seed is trained once and shared by its rules (its
+preset's world model, with `--train`'s fields over its [train] table), PPO restarts with
+seeds 100·S … (the preset's AgentConfig with `--agent`'s fields), chosen by `--choose R`, and
+the field and dream tests. The world model of a seed is trained once and shared by its rules (its
 stage is copied from the first rule's directory). Printed per draw: each member's held-out
 free-running RMSE and validation h = dream mass MAPE, the member picked, and
 `wm_controller`'s field figures with the issue's targets met. Not in `make bench`: a quick
@@ -21,11 +23,13 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import tomllib
 from dataclasses import replace
 from pathlib import Path
 
 from dreamfill.experiments.pipeline import run_pipeline
 from dreamfill.experiments.presets import pipeline_preset
+from dreamfill.logs.worksite import explore_sets
 from dreamfill.savedmodel import write_json_atomic
 
 KEPT = ("worksite", "label", "validation", "imitation", "explore", "baseline", "baseline_rl")
@@ -59,13 +63,24 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--json", type=Path)
+    p.add_argument("--train", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="world-model [train] fields on top of the preset's (TOML values)")
+    p.add_argument("--agent", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="AgentConfig fields on top of the preset's (TOML values)")
+    p.add_argument("--explore", type=int, default=None, metavar="N",
+                   help="fillings per exploring set (logs.worksite.explore_sets; default: the "
+                        "preset's). The explore stage then reruns in each draw")
     args = p.parse_args()
     base = pipeline_preset(args.preset)
+    base = replace(base, agent=replace(base.agent, **tomllib.loads("\n".join(args.agent))))
+    if args.explore is not None:
+        base = replace(base, explore=explore_sets(args.explore))
     rows = []
     for s in args.seeds:
         presets = args.out / f"seed-{s}-world-model.toml"  # one path: one world-model stage
         args.out.mkdir(parents=True, exist_ok=True)
-        presets.write_text(f'base = "{base.world_model}"\n[train]\nseed = {10 * s}\n')
+        train = "".join(f"{kv}\n" for kv in args.train)
+        presets.write_text(f'base = "{base.world_model}"\n[train]\nseed = {10 * s}\n{train}')
         first = None
         for rule in args.choose:
             out = args.out / f"seed-{s}-{rule}"

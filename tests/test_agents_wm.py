@@ -15,6 +15,7 @@ from dreamfill.agents.wm import (
     WMController,
     actor_from_policy,
     default_entry,
+    judge_in_every_dream,
     load_wm_controller,
     make_actor,
     train_agent,
@@ -26,7 +27,7 @@ from dreamfill.errors import CheckpointError, ConfigError
 from dreamfill.field import MACHINES, make_controller, simulate_cycles
 from dreamfill.logs.worksite import FillsConfig, simulate_fills
 from dreamfill.signals import ACTIONS, OBSERVATIONS
-from dreamfill.worldmodel.checkpoint import save_checkpoint
+from dreamfill.worldmodel.checkpoint import save_checkpoint, world_members
 from dreamfill.worldmodel.model import ModelConfig, WorldModel
 
 torch.set_num_threads(1)
@@ -377,6 +378,19 @@ def test_restarts_beside_the_member_whose_dream_weighs_the_validation_set_best(d
     for x in info["runs"]:
         assert x["member"] == best and x["validated_return"] == x["returns_by_member"][best]
     assert info["margin"]["dreams"] == 3
+    # judge = every: the same restarts (beside the same member), scored by the mean of their
+    # returns in every member's dream
+    every = tmp_path / "agent-validated-every"
+    train_agent(ensemble, path, every, replace(config, judge="every"), progress=False,
+                validation=path)  # fmt: skip
+    doc = json.loads((every / "restarts.json").read_text())
+    assert doc["select"] == "all_return" and doc["fittest"] == info["fittest"]
+    means = [float(np.mean(x["returns_by_member"])) for x in doc["runs"]]
+    assert [x["chosen"] for x in doc["runs"]] == [i == int(np.argmax(means)) for i in range(2)]
+    assert all(x["member"] == best for x in doc["runs"])
+    with pytest.raises(ConfigError, match="judge"):
+        train_agent(ensemble, path, tmp_path / "bad-judge", replace(config, judge="median"),
+                    progress=False, validation=path)  # fmt: skip
     with pytest.raises(ConfigError, match="--validation"):
         train_agent(ensemble, path, tmp_path / "no-validation", config, progress=False)
     bad = tmp_path / "no-force.parquet"
@@ -385,6 +399,31 @@ def test_restarts_beside_the_member_whose_dream_weighs_the_validation_set_best(d
         train_agent(ensemble, path, tmp_path / "bad-validation", config, progress=False,
                     validation=bad)  # fmt: skip
     assert not (tmp_path / "bad-validation" / "restarts").exists()  # refused before training
+
+
+def test_reward_mass_mean_trains_and_judges_on_every_members_mass(data, ensemble, tmp_path):
+    """reward_mass = mean: the training, evaluation and judging dreams read the members' mean
+    m̂ (the judges' returns differ from those of the followed member's m̂); one world model is
+    refused with a clear error."""
+    root, path, _ = data
+    config = AgentConfig(episodes=2, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
+                         field_fillings=0, restarts=2, choose="all", choose_dreams=3,
+                         reward_mass="mean")  # fmt: skip
+    out = tmp_path / "agent-mean"
+    train_agent(ensemble, path, out, config, progress=False)
+    runs = [out / "restarts" / f"seed-{s}" for s in (0, 1)]
+    mean = judge_in_every_dream(runs, world_members(ensemble), path, config)
+    followed = judge_in_every_dream(runs, world_members(ensemble), path,
+                                    replace(config, reward_mass="followed"))  # fmt: skip
+    info = json.loads((out / "restarts.json").read_text())
+    assert [r["returns_by_member"] for r in info["runs"]] == mean
+    assert np.isfinite(mean).all() and not np.allclose(mean, followed)
+    with pytest.raises(ConfigError, match="reward_mass 'mean' needs an ensemble"):
+        train_agent(root / "wm", path, tmp_path / "one", replace(config, restarts=1,
+                                                                  choose="own"), progress=False)
+    with pytest.raises(ConfigError, match="reward_mass"):
+        train_agent(ensemble, path, tmp_path / "bad", replace(config, reward_mass="median"),
+                    progress=False)  # fmt: skip
 
 
 def test_select_by_the_other_members_dreams(data, ensemble):

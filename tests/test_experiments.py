@@ -50,14 +50,15 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
     # the models, and so every controller figure, depend on the CPU's kernels: both name them
     kernels = torch.backends.cpu.get_cpu_capability()
     assert saved["machine"]["cpu_capability"] == kernels and f"kernels {kernels}" in report
-    assert saved["agent"]["restarts"]["select"] == "validated_return"
-    assert "PPO restarts, the controller chosen by `validated_return`" in report
+    assert saved["agent"]["restarts"]["select"] == "all_return"  # judged in every dream
+    assert "PPO restarts, the controller chosen by `all_return`" in report
+    assert "judged in every member's dream" in report
     assert TINY.explore  # the exploring operators' stage runs too
     for k in range(TINY.world_model_members):  # an ensemble, as quick's
         wm_meta = json.loads((out / f"models/world_model/member-{k}/best/meta.json").read_text())
         assert "explore-" in json.dumps(wm_meta)  # the world model learnt from them
     choice = json.loads((out / "models/wm_controller/restarts.json").read_text())
-    assert choice["select"] == "validated_return" and len(choice["runs"]) == 2
+    assert choice["select"] == "all_return" and len(choice["runs"]) == 2
     assert choice["margin"]["dreams"] == TINY.agent.choose_dreams and "judge's margin" in report
     # the member whose dream weighs the validation set best, as eval-wm measured each member
     evaluated = json.loads((out / "eval_wm" / "metrics.json").read_text())["members"]
@@ -206,7 +207,7 @@ def test_presets_are_one_definition():
     from dreamfill.logs.worksite import explore_sets
 
     assert QUICK.world_model == "dream" and QUICK.trials == 10
-    assert QUICK.explore == explore_sets()
+    assert QUICK.explore == explore_sets(200)
     assert QUICK.materials[0] == "gravel-0-64" and len(QUICK.materials) >= 3
     assert all(m in MATERIALS for p in PIPELINE_PRESETS.values() for m in p.materials)
 
@@ -262,12 +263,13 @@ def test_choosing_in_other_members_dreams_needs_an_ensemble():
 
     from dreamfill.errors import ConfigError
 
-    for choose in ("others", "all"):
-        agent = dataclasses.replace(TINY.agent, choose=choose)
+    for change in ({"choose": "others"}, {"choose": "all"}, {"judge": "every"}):
+        agent = dataclasses.replace(TINY.agent, **change)
         bad = dataclasses.replace(TINY, world_model_members=1, agent=agent)
         with pytest.raises(ConfigError, match="world_model_members >= 2"):
             bad.check()
-    dataclasses.replace(TINY, world_model_members=1).check()  # fittest: one model is fine
+    one = dataclasses.replace(TINY.agent, judge="member")  # validated, its own judge: one model
+    dataclasses.replace(TINY, world_model_members=1, agent=one).check()
 
 
 def test_explore_sets_of_one_material_are_refused():

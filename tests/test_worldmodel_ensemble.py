@@ -210,3 +210,28 @@ def test_cli_trains_and_resumes_an_ensemble(fills, tmp_path):
     assert [c.train_config["seed"] for c in load_ensemble(run)] == [3, 4]
     twice = _cli(*args, "--preset", str(preset), env=_env())
     assert twice.returncode == 2 and "already holds an ensemble" in twice.stderr
+
+
+def test_mean_mass_is_every_members_mass_on_the_followed_dream(dfills, norm):
+    """reward_mass "mean": the dream follows one member's x̂ and reports the mean of the
+    members' m̂ on it; member 1's mass means one std higher lift it by half a std."""
+    a, b = ramp_model(norm), ramp_model(norm)
+    with torch.no_grad():
+        b.head.bias[2 + 7 - 1] += 1.0
+        b.head.bias[2 + 7 + 7 - 1] += 1.0
+    envs = {rule: BatchedDreamEnv(4, [a, b], dfills, kappa=0.0, normalizer=norm, seed=0,
+                                  member=0, mass=rule)
+            for rule in ("followed", "mean")}  # fmt: skip
+    half_std = 0.5 * norm.mass_std
+    obs = {rule: env.reset() for rule, env in envs.items()}
+    assert np.array_equal(obs["followed"], obs["mean"])
+    for _ in range(3):
+        out = {}
+        for rule, env in envs.items():
+            env.step_async(np.tile([0.3, 0.1, 0.8], (4, 1)))
+            out[rule] = env.step_wait()
+        assert np.array_equal(out["followed"][0], out["mean"][0])  # the same dream
+        for f, m in zip(out["followed"][3], out["mean"][3], strict=True):
+            assert m["predicted_mass"] == pytest.approx(f["predicted_mass"] + half_std, rel=1e-5)
+    with pytest.raises(ConfigError, match="mass"):
+        BatchedDreamEnv(2, [a, b], dfills, normalizer=norm, mass="median")

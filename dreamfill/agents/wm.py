@@ -90,6 +90,7 @@ from dreamfill.agents.fieldrun import run_fillings
 from dreamfill.controller import EntryProgram
 from dreamfill.cycle import reward
 from dreamfill.dataset import Normalizer, fingerprint
+from dreamfill.dream.core import MASS_RULES
 from dreamfill.errors import CheckpointError, ConfigError
 from dreamfill.signals import ACTION_REPEAT, ACTIONS, DT, OBSERVATIONS, prime_length
 from dreamfill.table1 import TABLE1
@@ -162,6 +163,11 @@ class AgentConfig:
     """λ of the `penalty` guard."""
     guard_threshold: float = 0.5
     """Disagreement (normalised units) above which the `terminate` guard halts a dream."""
+    reward_mass: str = "followed"
+    """Whose final-mass prediction m̂ the dream's reward reads: `followed`, the member the
+    dream follows (and the controller runs beside); `mean`, the mean of every member's m̂
+    on that same dream (`dream.core`, needs a `train-wm --ensemble K` world model; all K are
+    stepped, about K times the dream's cost). The judges of `choose` read the same."""
     select: str = "dream"
     """Which evaluation picks `best/`: `dream` (the highest dream reward, the paper's way),
     `field` (the highest field reward on the training materials, the policy before PPO
@@ -198,6 +204,13 @@ class AgentConfig:
     maximises is that prediction, and the signals' free-running fit did not tell which
     member's mass head would be exploited. Either way `restarts.json` holds each restart's
     return in every member's dream."""
+    judge: str = "member"
+    """Whose dreams score the restarts for `choose`: `member`, the rule's own judges (above);
+    `every`, every ensemble member's dream, the mean of the returns, whichever member the
+    restarts trained beside. A policy that exploits the errors of the member it trained
+    beside earns a high return there only: in the other members' dreams it does not (on
+    field 2.2, restarts whose own dream promised 10 t scored 0.23-0.24 in another member's
+    against 0.53 for the one the field weighed best; the README's "Which dream judges")."""
     choose_dreams: int = 64
     """Dreams per judging member of the choice among restarts (primed on the training
     fillings)."""
@@ -604,6 +617,8 @@ RESTARTS = "restarts"
 
 
 CHOICES = ("own", "others", "all", "fittest", "validated")
+JUDGES = ("member", "every")
+"""`AgentConfig.judge`."""
 ONE_MEMBER = ("fittest", "validated")
 """The choices that train every restart beside one member, picked by its fit (`member_fit`)."""
 SELECT_KEYS = {"dream": "dream_reward", "field": "field_reward", "others": "others_return"}
@@ -646,11 +661,11 @@ def _train_restarts(
     threads (PPO on a 64-unit policy beside a 64-unit dream does not keep two cores busy)."""
     t_start = time.perf_counter()
     members = world_members(model_dir)
-    if config.choose in ("others", "all") and len(members) < 2:
+    if (config.choose in ("others", "all") or config.judge == "every") and len(members) < 2:
+        what = f"choose {config.choose!r}" if config.judge == "member" else "judge 'every'"
         raise ConfigError(
-            f"{model_dir}: choose {config.choose!r} judges each restart in the ensemble "
-            f"members' dreams, but it holds {len(members)} world model (train-wm --ensemble K, "
-            "K >= 2)"
+            f"{model_dir}: {what} judges each restart in the ensemble members' dreams, but it "
+            f"holds {len(members)} world model (train-wm --ensemble K, K >= 2)"
         )
     fit = member_fit(config.choose, members, validation)
     fittest = fit["member"] if fit else None
@@ -711,7 +726,7 @@ def _train_restarts(
                                                   if j != sub.member]))
         if fit:
             row[f"{config.choose}_return"] = returns[fittest]  # fmt: skip
-    key = f"{config.choose}_return"
+    key = "all_return" if config.judge == "every" else f"{config.choose}_return"
     pick = max(range(len(runs)), key=lambda i: runs[i][key])
     won = results[pick]
     for entry in sorted(won.directory.iterdir()):  # each replaced whole, atomically
@@ -725,8 +740,8 @@ def _train_restarts(
         row["chosen"] = i == pick
     doc = {"select": key, "runs": runs}
     if len(runs) > 1:
-        judges = [_judges(config.choose, sub.member, fittest, len(members))
-                  for _, sub, _ in runs_args]  # fmt: skip
+        judges = [_judges("all" if config.judge == "every" else config.choose, sub.member,
+                          fittest, len(members)) for _, sub, _ in runs_args]  # fmt: skip
         doc["margin"] = judge_margin(dreams, judges, pick, [r["seed"] for r in runs])
     if fit:
         doc["fittest"] = fit
@@ -755,14 +770,19 @@ class MemberDreams:
         from dreamfill.dream.priming import build_priming_set
 
         self.config = config
-        self.dreamers, self.fills = [], []
-        for member in members:
-            worlds, norm, name = load_world(member, device=config.device)
-            dreamer = Dreamer(worlds, norm, build_priming_set(data, norm, ticks=ticks),
-                              config.kappa, name)  # fmt: skip
-            rng = np.random.default_rng([config.seed, 0xC4])
-            self.dreamers.append(dreamer)
-            self.fills.append(rng.integers(len(dreamer.priming), size=config.choose_dreams))
+        loaded = [load_world(member, device=config.device) for member in members]
+        if config.reward_mass == "mean" and len(members) > 1:
+            # member j's dream is the ensemble's following j, every member's m̂ averaged
+            norm = loaded[0][1]
+            shared = Dreamer([w for worlds, _, _ in loaded for w in worlds], norm,
+                             build_priming_set(data, norm, ticks=ticks), config.kappa,
+                             str(Path(members[0]).parent), mass="mean")  # fmt: skip
+            self.dreamers = [shared] * len(members)
+        else:
+            self.dreamers = [Dreamer(w, norm, build_priming_set(data, norm, ticks=ticks),
+                                     config.kappa, name) for w, norm, name in loaded]  # fmt: skip
+        self.fills = [np.random.default_rng([config.seed, 0xC4]).integers(
+            len(d.priming), size=config.choose_dreams) for d in self.dreamers]  # fmt: skip
 
     def dream_returns(self, controller: Any, members: list[int]) -> list[np.ndarray]:
         """The controller's discounted return in each dream [choose_dreams] of each of
@@ -771,7 +791,9 @@ class MemberDreams:
 
         out = []
         for j in members:
-            run = run_in_dream(controller, self.dreamers[j], self.fills[j], self.config.seed)
+            follow = np.full(len(self.fills[j]), j) if self.dreamers[j].n_members > 1 else None
+            run = run_in_dream(controller, self.dreamers[j], self.fills[j], self.config.seed,
+                               follow)  # fmt: skip
             out.append(np.asarray(discounted_return(run, self.config.w1), dtype=np.float64))
         return out
 
@@ -879,6 +901,10 @@ def train_agent(
         )
     if config.guard not in GUARD_NAMES:
         raise ConfigError(f"guard must be one of {GUARD_NAMES}, got {config.guard!r}")
+    if config.judge not in JUDGES:
+        raise ConfigError(f"judge must be one of {JUDGES}, got {config.judge!r}")
+    if config.reward_mass not in MASS_RULES:
+        raise ConfigError(f"reward_mass must be one of {MASS_RULES}, got {config.reward_mass!r}")
     state: dict = {}
     if resume:
         if not (last_dir / savedmodel.META).is_file():
@@ -897,8 +923,8 @@ def train_agent(
             f"member {config.member!r}: {model_dir} has {len(members)} world model(s)"
         )
     world_dir = resolve_checkpoint(members[config.member])
-    guarded = config.guard != "none"
-    dream_model, follow = (Path(model_dir), config.member) if guarded else (world_dir, 0)
+    every = config.guard != "none" or config.reward_mass == "mean"  # every member stepped
+    dream_model, follow = (Path(model_dir), config.member) if every else (world_dir, 0)
     fills, source = load_fills(data)
     entry = (
         EntryProgram.from_dict(savedmodel.read_json(last_dir / ENTRY))
@@ -928,15 +954,14 @@ def train_agent(
     env = TimedEnv(BatchedDreamEnv(config.n_envs, dream_model, fills, config.kappa, config.w1,
                                    seed=dream_seed, time_limit=config.time_limit,
                                    device=config.device, prime_ticks=prime_ticks, member=follow,
-                                   **config.dream_guard()))  # fmt: skip
-    if guarded and env.venv.dreamer.n_members < 2:
-        raise ConfigError(
-            f"{dream_model}: guard {config.guard!r} needs an ensemble (train-wm --ensemble K)"
-        )
+                                   mass=config.reward_mass, **config.dream_guard()))  # fmt: skip
+    if every and env.venv.dreamer.n_members < 2:
+        what = f"guard {config.guard!r}" if config.guard != "none" else "reward_mass 'mean'"
+        raise ConfigError(f"{dream_model}: {what} needs an ensemble (train-wm --ensemble K)")
     eval_env = BatchedDreamEnv(config.eval_dreams, dream_model, fills, config.kappa, config.w1,
                                seed=config.seed + 1, time_limit=config.time_limit,
                                device=config.device, prime_ticks=prime_ticks,
-                               member=follow)  # fmt: skip
+                               member=follow, mass=config.reward_mass)  # fmt: skip
     command = median_command(fills, entry.ticks) if config.init_command == "operator" else None
     ppo = _make_ppo(env, config, out / "tensorboard", command)
     world = load_checkpoint(world_dir, map_location=config.device)

@@ -56,6 +56,10 @@ def register(app: typer.Typer) -> None:
         guard_threshold: Annotated[
             float, typer.Option(help="disagreement that halts a dream (--guard terminate)")
         ] = 0.5,
+        reward_mass: Annotated[
+            str, typer.Option(help="m̂ of the reward: the followed ensemble member's (followed) "
+                                   "or every member's mean (mean)")
+        ] = "followed",
         shared_start: Annotated[
             bool,
             typer.Option(help="prime the dreams on the entry program's span (else 10 %)"),
@@ -81,6 +85,11 @@ def register(app: typer.Typer) -> None:
                               "that fits its held-out fillings best (fittest) or whose dream "
                               "predicts --validation's final masses best (validated)"),
         ] = "own",
+        judge: Annotated[
+            str,
+            typer.Option(help="restarts scored in --choose's dreams (member) or in every "
+                              "ensemble member's dream, the mean (every)"),
+        ] = "member",
         validation: Annotated[
             Path | None,
             typer.Option(help="fills file (e.g. the validation set) that --choose validated "
@@ -103,9 +112,11 @@ def register(app: typer.Typer) -> None:
                              eval_every=eval_every, eval_dreams=eval_dreams,
                              field_fillings=field_fillings, kappa=kappa, seed=seed,
                              device=device, guard=guard, guard_lambda=guard_lambda,
-                             guard_threshold=guard_threshold, shared_start=shared_start,
+                             guard_threshold=guard_threshold, reward_mass=reward_mass,
+                             shared_start=shared_start,
                              init_command=init_command, select=select,
-                             restarts=restarts, choose=choose, member=member)  # fmt: skip
+                             restarts=restarts, choose=choose, judge=judge,
+                             member=member)  # fmt: skip
         r = train_agent(model, data, out, config, resume=resume, jobs=jobs,
                         validation=validation)
         t = r.timing

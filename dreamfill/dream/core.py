@@ -18,6 +18,11 @@ model step their one-step predictions can be compared: the disagreement is the s
 deviation across members of each member's mixture mean, in normalised units, averaged over
 the six observations (`Dream.dx`) and for the mass (`Dream.dm`), the largest over the model
 steps of the latest agent step. K members cost about K times one member.
+
+The mass a dream reports (`Dream.m`, the reward's m̂) is the followed member's (`mass =
+"followed"`) or the mean of every member's m̂ on the same dream (`mass = "mean"`): a policy
+then earns its reward only where all the members' mass heads agree it has filled, and their
+errors, which differ in sign from member to member on the validation set, partly cancel.
 """
 
 from __future__ import annotations
@@ -40,6 +45,9 @@ from dreamfill.worldmodel.rollout import PRECISIONS, Rollout, mixture_mean
 
 from .kernels import fused_lstm_cell
 from .priming import PrimingSet
+
+MASS_RULES = ("followed", "mean")
+"""Which m̂ a dream of an ensemble reports (see the module doc)."""
 
 K_MAX = round(T_LOAD_MAX / DT)
 """Model steps from the first loading sample to the time limit (22.5 s / 15 ms = 1 500)."""
@@ -169,7 +177,10 @@ class Dreamer(Rollout):
         source: str = "<world model>",
         precision: str = "float32",
         compile: bool = False,
+        mass: str = "followed",
     ) -> None:
+        if mass not in MASS_RULES:
+            raise ConfigError(f"mass must be one of {list(MASS_RULES)}, got {mass!r}")
         if not (isinstance(kappa, int | float) and math.isfinite(kappa) and kappa >= 0):
             raise ConfigError(f"temperature kappa must be a finite number >= 0, got {kappa!r}")
         if precision not in PRECISIONS:
@@ -186,6 +197,7 @@ class Dreamer(Rollout):
         except CheckpointError as err:
             raise CheckpointError(f"{source}: {err}") from err
         self.members: list[Rollout] = [self, *others]
+        self.mean_mass = mass == "mean" and len(self.members) > 1
         self.priming = priming
         self.source = source
         self._act_mean = torch.tensor(normalizer.act_mean, device=self.device)
@@ -277,6 +289,10 @@ class Dreamer(Rollout):
         mix = Mixture(pi[rows, member], mu[rows, member], ls[rows, member])
         u, eps = (noise.u[0], noise.eps[0]) if noise is not None else (None, None)
         x_next, m_next = self.first(self._cache_x[index], mix, u, eps)
+        if self.mean_mass:
+            m_next = torch.stack([r.first(self._cache_x[index], Mixture(pi[:, j], mu[:, j],
+                                                                        ls[:, j]), u, eps)[1]
+                                  for j, r in enumerate(self.members)]).mean(0)  # fmt: skip
         # Fresh dense tensors: the same strides as the model step returns (no recompiles).
         x = x_next.new_empty(n, MASS_INDEX).copy_(x_next)
         m = m_next.new_empty(n).copy_(m_next)
@@ -415,7 +431,8 @@ class Dreamer(Rollout):
             dx = torch.where(alive, torch.maximum(dx, sd[:, :MASS_INDEX].mean(1)), dx)
             dm = torch.where(alive, torch.maximum(dm, sd[:, MASS_INDEX]), dm)
             x = torch.where(alive[:, None], torch.stack(xs)[member, rows], x)
-            m = torch.where(alive, torch.stack(ms)[member, rows], m)
+            m_new = torch.stack(ms).mean(0) if self.mean_mass else torch.stack(ms)[member, rows]
+            m = torch.where(alive, m_new, m)
             k = k + alive
             done, _, marks, kp = self._ends(x, k, alive, done, marks, kp)
             for buf in bufs:

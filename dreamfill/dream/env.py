@@ -141,6 +141,7 @@ def make_dreamer(
     precision: str,
     compile: bool,
     prime_ticks: int = 0,
+    mass: str = "followed",
 ) -> Dreamer:
     """Load the world model(s) and the priming fillings and check they belong together."""
     world, norm, source = load_world(model, normalizer, device)
@@ -148,7 +149,8 @@ def make_dreamer(
     priming = build_priming_set(
         data, norm, pile=pile, material=material, site=site, device=dev, ticks=prime_ticks
     )
-    return Dreamer(world, norm, priming, kappa, source, precision=precision, compile=compile)
+    return Dreamer(world, norm, priming, kappa, source, precision=precision, compile=compile,
+                   mass=mass)
 
 
 def reward(mass_kg: np.ndarray, w1: float) -> np.ndarray:
@@ -194,6 +196,8 @@ class DreamEnv(gym.Env):
         time_limit: "truncate" (the paper; SB3 bootstraps) or "fail" (terminated, reward 0).
         guard, guard_lambda, guard_threshold: what to do with an ensemble's disagreement
             (`Guard`; see the module docstring).
+        mass: "followed" (the followed member's m̂ is the reward's) or "mean" (the mean of an
+            ensemble's members' m̂ on the same dream; see `core`).
         device: where to load a checkpoint directory (default: CUDA if present, else CPU).
         precision: "float32" or "bfloat16" for the LSTM's matrix multiply.
         compile: torch.compile the MDN head and sampling, and on CPU use the fused C++ LSTM
@@ -224,12 +228,13 @@ class DreamEnv(gym.Env):
         precision: str = "float32",
         compile: bool = False,
         prime_ticks: int = 0,
+        mass: str = "followed",
     ) -> None:
         check_options(time_limit, w1)
         self.guard = Guard(guard, float(guard_lambda), float(guard_threshold))
         self.dreamer = make_dreamer(
             model, data, kappa, normalizer, pile, material, site, device, precision, compile,
-            prime_ticks,
+            prime_ticks, mass,
         )
         self.kappa, self.w1, self.time_limit = self.dreamer.kappa, float(w1), time_limit
         self.observation_space = observation_space(self.dreamer.hidden_size)

@@ -72,6 +72,7 @@ class BatchedDreamEnv(VecEnv):
         compile: bool = False,
         prime_ticks: int = 0,
         member: int | None = None,
+        mass: str = "followed",
     ) -> None:
         if not (isinstance(n_envs, int) and n_envs >= 1):
             raise ConfigError(f"n_envs must be a positive integer, got {n_envs!r}")
@@ -79,7 +80,7 @@ class BatchedDreamEnv(VecEnv):
         self.guard = Guard(guard, float(guard_lambda), float(guard_threshold))
         self.dreamer = make_dreamer(
             model, data, kappa, normalizer, pile, material, site, device, precision, compile,
-            prime_ticks,
+            prime_ticks, mass,
         )
         self.kappa, self.w1, self.time_limit = self.dreamer.kappa, float(w1), time_limit
         if member is not None and not 0 <= member < self.dreamer.n_members:

@@ -85,6 +85,9 @@ class PipelinePreset:
                 f"preset {self.name}: agent.choose {self.agent.choose!r} needs "
                 "world_model_members >= 2"
             )
+        if self.agent.judge == "every" and self.world_model_members < 2:
+            raise ConfigError(f"preset {self.name}: agent.judge 'every' needs "
+                              "world_model_members >= 2")
         materials = [c.material for c in self.explore]
         if len(set(materials)) != len(materials):
             raise ConfigError(
@@ -103,7 +106,7 @@ TINY = PipelinePreset(
     world_model_epochs=1,
     world_model_members=2,
     agent=AgentConfig(episodes=16, n_envs=4, n_steps=32, eval_every=16, eval_dreams=4,
-                      field_fillings=1, restarts=2, choose="validated",
+                      field_fillings=1, restarts=2, choose="validated", judge="every",
                       choose_dreams=4),  # fmt: skip
     validation=FillsConfig(machine="validation", operator="op-v", material=TEST_MATERIAL, n=4,
                            faces=2),  # fmt: skip
@@ -122,17 +125,18 @@ QUICK = PipelinePreset(
     name="quick",
     worksite=WORKSITE_PRESETS["quick"],
     # The recipe: the world model's data and preset, and PPO's settings.
-    explore=explore_sets(),
+    explore=explore_sets(200),
     world_model="dream",
     world_model_members=3,
-    agent=replace(AGENT_PRESETS["quick"], choose="validated"),
+    agent=replace(AGENT_PRESETS["quick"], choose="validated", judge="every"),
 )
-"""`make demo`: ~1 000 recorded fillings and 600 of exploring operators with dithered
+"""`make demo`: ~1 000 recorded fillings and 1 200 of exploring operators with dithered
 commands, the 64-unit residual world model (`dream`) as a 3-member ensemble, PPO (Table 1) for
 10 000 dream episodes from the operators' median command, four seeds, two at a time, all in
-the dream of the member whose dream predicts the validation set's final masses best, and the
-one that member's dream rates best (`AgentConfig.choose = "validated"`), 10 trials on three
-materials."""
+the dream of the member whose dream predicts the validation set's final masses best
+(`AgentConfig.choose = "validated"`), and the one every member's dream rates best on average
+(`judge = "every"`), 10 trials on three materials. 1 200 exploring fillings, not 600, and
+every member judging, not the validated one alone: README, "Which dreams judge"."""
 
 PAPER = PipelinePreset(
     name="paper",

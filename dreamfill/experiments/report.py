@@ -283,6 +283,10 @@ def write_report(results: dict, path: Path) -> None:
             lines += ["", f"Every restart trained in member {fit['member']}'s dream: its "
                       "final-mass error at h = dream on the validation set is the lowest "
                       f"(MAPE, member 0 / 1 / …: {mape} %)."]  # fmt: skip
+        if fit and restarts["select"] == "all_return":
+            lines += ["", "They were judged in every member's dream (the mean of the returns "
+                      "above), not in that member's alone: a restart that exploits its "
+                      "member's errors scores high in that dream only."]  # fmt: skip
         if "margin" in restarts:
             mg = restarts["margin"]
             verdict = ("ahead by more than two standard errors" if mg["separated"] else

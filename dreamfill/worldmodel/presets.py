@@ -66,6 +66,10 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # h = dream mass MAPE 10.1 % against 101 %. Each part is needed: residual on the worksite's
     # fillings alone 0.28 / 7.4 % / 13.8 %, with exploring operators undithered 0.56 / 23.1 % /
     # 17.8 %. (The former `dream` preset, absolute with a dream-mass loss, is superseded.)
+    # Tried on it and not taken (field 2.2, the quick pipeline's data, seeds 30-32): the
+    # dream-mass loss (dream_mass = 1). Validation h = dream mass MAPE 26.5 / 26.3 / 11.7 %
+    # against 19.8 / 16.1 / 16.7 % without; the quick recipe's wm_controller (beside the
+    # validated member) 5 419 kg in 3.32 s on gravel-0-64 against 6 487 kg in 19.4 s.
     "dream": TrainConfig(batch_size=16, lr=3e-3, max_epochs=40, patience=6, mass_weight=100.0,
                          filter=False),  # fmt: skip
 }
