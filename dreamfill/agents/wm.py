@@ -38,7 +38,9 @@ the member whose free-running rollouts fit the world model's own held-out fillin
 judges them in its dream; `validated` does the same beside the member whose dream's final
 mass errs least on a validation set's fillings (`train_agent(validation=...)`, the quick
 preset's; the README's "Which member's dream" and "Which dream to train and choose in" have
-the numbers for and against each rule).
+the numbers for and against each rule). `judge = every` scores the restarts, whichever member
+they trained beside, by the mean of their returns in every member's dream (the quick
+preset's, with `validated`: README, "Which dreams judge").
 
 **Evaluation.** Every `eval_every` episodes a separate batch of dreams runs the policy without
 exploration noise (the mean action) for one episode each (mean reward, predicted mass, loading
@@ -210,7 +212,7 @@ class AgentConfig:
     restarts trained beside. A policy that exploits the errors of the member it trained
     beside earns a high return there only: in the other members' dreams it does not (on
     field 2.2, restarts whose own dream promised 10 t scored 0.23-0.24 in another member's
-    against 0.53 for the one the field weighed best; the README's "Which dream judges")."""
+    against 0.53 for the one the field weighed best; the README's "Which dreams judge")."""
     choose_dreams: int = 64
     """Dreams per judging member of the choice among restarts (primed on the training
     fillings)."""

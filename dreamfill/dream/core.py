@@ -21,8 +21,9 @@ steps of the latest agent step. K members cost about K times one member.
 
 The mass a dream reports (`Dream.m`, the reward's m̂) is the followed member's (`mass =
 "followed"`) or the mean of every member's m̂ on the same dream (`mass = "mean"`): a policy
-then earns its reward only where all the members' mass heads agree it has filled, and their
-errors, which differ in sign from member to member on the validation set, partly cancel.
+then earns its reward only where all the members' mass heads agree it has filled, and where
+the members err in different directions their errors partly cancel (where they share a bias,
+the mean has it too: README, "Which dreams judge").
 """
 
 from __future__ import annotations
