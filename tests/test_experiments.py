@@ -207,7 +207,7 @@ def test_presets_are_one_definition():
     from dreamfill.logs.worksite import explore_sets
 
     assert QUICK.world_model == "dream" and QUICK.trials == 10
-    assert QUICK.explore == explore_sets(200)
+    assert QUICK.explore == explore_sets()
     assert QUICK.materials[0] == "gravel-0-64" and len(QUICK.materials) >= 3
     assert all(m in MATERIALS for p in PIPELINE_PRESETS.values() for m in p.materials)
 

@@ -125,18 +125,18 @@ QUICK = PipelinePreset(
     name="quick",
     worksite=WORKSITE_PRESETS["quick"],
     # The recipe: the world model's data and preset, and PPO's settings.
-    explore=explore_sets(200),
+    explore=explore_sets(),
     world_model="dream",
     world_model_members=3,
     agent=replace(AGENT_PRESETS["quick"], choose="validated", judge="every"),
 )
-"""`make demo`: ~1 000 recorded fillings and 1 200 of exploring operators with dithered
+"""`make demo`: ~1 000 recorded fillings and 600 of exploring operators with dithered
 commands, the 64-unit residual world model (`dream`) as a 3-member ensemble, PPO (Table 1) for
 10 000 dream episodes from the operators' median command, four seeds, two at a time, all in
 the dream of the member whose dream predicts the validation set's final masses best
 (`AgentConfig.choose = "validated"`), and the one every member's dream rates best on average
-(`judge = "every"`), 10 trials on three materials. 1 200 exploring fillings, not 600, and
-every member judging, not the validated one alone: README, "Which dreams judge"."""
+(`judge = "every"`), 10 trials on three materials. Every member judging, not the validated
+one alone, and why 600 exploring fillings and not 1 200: README, "Which dreams judge"."""
 
 PAPER = PipelinePreset(
     name="paper",
