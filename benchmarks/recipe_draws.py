@@ -72,7 +72,11 @@ def main() -> None:
                         "preset's). The explore stage then reruns in each draw")
     args = p.parse_args()
     base = pipeline_preset(args.preset)
-    base = replace(base, agent=replace(base.agent, **tomllib.loads("\n".join(args.agent))))
+    try:
+        base = replace(base, agent=replace(base.agent, **tomllib.loads("\n".join(args.agent))))
+    except (tomllib.TOMLDecodeError, TypeError) as err:
+        p.error(f"--agent {args.agent}: expected AgentConfig fields as KEY=VALUE with TOML "
+                f"values (reward_mass=\"mean\", episodes=3000): {err}")
     if args.explore is not None:
         base = replace(base, explore=explore_sets(args.explore))
     rows = []

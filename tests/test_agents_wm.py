@@ -391,6 +391,7 @@ def test_restarts_beside_the_member_whose_dream_weighs_the_validation_set_best(d
     with pytest.raises(ConfigError, match="judge"):
         train_agent(ensemble, path, tmp_path / "bad-judge", replace(config, judge="median"),
                     progress=False, validation=path)  # fmt: skip
+    assert not (tmp_path / "bad-judge").exists()  # refused before anything is written
     with pytest.raises(ConfigError, match="--validation"):
         train_agent(ensemble, path, tmp_path / "no-validation", config, progress=False)
     bad = tmp_path / "no-force.parquet"
@@ -424,6 +425,7 @@ def test_reward_mass_mean_trains_and_judges_on_every_members_mass(data, ensemble
     with pytest.raises(ConfigError, match="reward_mass"):
         train_agent(ensemble, path, tmp_path / "bad", replace(config, reward_mass="median"),
                     progress=False)  # fmt: skip
+    assert not (tmp_path / "bad").exists()
 
 
 def test_select_by_the_other_members_dreams(data, ensemble):

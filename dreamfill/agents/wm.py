@@ -883,6 +883,10 @@ def train_agent(
             f"choose must be one of {CHOICES} ('others', 'all', 'fittest' and 'validated' with "
             f"restarts >= 2), got {config.choose!r} with restarts {config.restarts}"
         )
+    if config.judge not in JUDGES:
+        raise ConfigError(f"judge must be one of {JUDGES}, got {config.judge!r}")
+    if config.reward_mass not in MASS_RULES:
+        raise ConfigError(f"reward_mass must be one of {MASS_RULES}, got {config.reward_mass!r}")
     if config.restarts > 1:
         return _train_restarts(model_dir, data, out, config, resume, progress, jobs, validation)
     if resume and (out / RESTARTS).is_dir():
@@ -903,10 +907,6 @@ def train_agent(
         )
     if config.guard not in GUARD_NAMES:
         raise ConfigError(f"guard must be one of {GUARD_NAMES}, got {config.guard!r}")
-    if config.judge not in JUDGES:
-        raise ConfigError(f"judge must be one of {JUDGES}, got {config.judge!r}")
-    if config.reward_mass not in MASS_RULES:
-        raise ConfigError(f"reward_mass must be one of {MASS_RULES}, got {config.reward_mass!r}")
     state: dict = {}
     if resume:
         if not (last_dir / savedmodel.META).is_file():
