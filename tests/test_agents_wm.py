@@ -444,6 +444,31 @@ def test_select_by_the_other_members_dreams(data, ensemble):
         train_agent(root / "wm", path, root / "select-others-single", config, progress=False)
 
 
+def test_select_by_every_members_dream(data, ensemble):
+    """select = every: PPO's evaluations (not the policy before PPO) score the policy by the
+    mean of its returns in every member's dream, the followed one included, the same judges
+    (`MemberDreams`) as judge = every; best/ is the highest."""
+    from dreamfill.agents.wm import MemberDreams, load_wm_controller, world_members
+
+    root, path, _ = data
+    out = root / "agent-select-every"
+    config = AgentConfig(episodes=4, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
+                         field_fillings=0, select="every", choose_dreams=3)  # fmt: skip
+    train_agent(ensemble, path, out, config, progress=False)
+    evals = pl.read_csv(out / "eval.csv")
+    assert evals["episodes"].to_list() == [2, 4]
+    best = json.loads((out / "best" / "meta.json").read_text())["eval"]
+    assert best["all_return"] == evals["all_return"].max()
+    members = world_members(ensemble)
+    judge = MemberDreams(members, path, config, load_wm_controller(out / "last").entry.ticks)
+    returns = judge.returns(load_wm_controller(out / "last"), [0, 1])
+    last = evals.row(-1, named=True)
+    assert last["all_return"] == pytest.approx(np.mean(returns), abs=1e-6)
+    assert last["others_return"] == pytest.approx(returns[1], abs=1e-6)
+    with pytest.raises(ConfigError, match="select 'every'"):
+        train_agent(root / "wm", path, root / "select-every-single", config, progress=False)
+
+
 def test_member_picks_the_world_model_the_policy_runs_beside(data, ensemble):
     root, path, _ = data
     out = root / "agent-member"

@@ -174,9 +174,12 @@ class AgentConfig:
     """Which evaluation picks `best/`: `dream` (the highest dream reward, the paper's way),
     `field` (the highest field reward on the training materials, the policy before PPO
     included: where the dream overrates what PPO found, the machine's own test decides;
-    never the test pile) or `others` (the highest discounted return in the other ensemble
+    never the test pile), `others` (the highest discounted return in the other ensemble
     members' dreams, `MemberDreams`, the policy before PPO included: a held-out dream, as a
-    held-out set stops a fit early)."""
+    held-out set stops a fit early) or `every` (the highest mean discounted return in every
+    member's dream, the followed one included: `judge = every`'s score, applied to the
+    evaluations within a run; PPO's evaluations only, so `best/` is always a policy PPO
+    trained)."""
     seed: int = 0
     """Seed of PPO, the dreams and the field evaluation."""
     restarts: int = 1
@@ -623,7 +626,8 @@ JUDGES = ("member", "every")
 """`AgentConfig.judge`."""
 ONE_MEMBER = ("fittest", "validated")
 """The choices that train every restart beside one member, picked by its fit (`member_fit`)."""
-SELECT_KEYS = {"dream": "dream_reward", "field": "field_reward", "others": "others_return"}
+SELECT_KEYS = {"dream": "dream_reward", "field": "field_reward", "others": "others_return",
+               "every": "all_return"}
 """`AgentConfig.select` → the evaluation column that picks `best/`."""
 
 
@@ -762,9 +766,9 @@ def _train_restart(threads: int, model_dir, data, run: Path, config: AgentConfig
 
 
 class MemberDreams:
-    """The judges of `choose` and `select = others`: every ensemble member's dream, primed on
-    the same `choose_dreams` training fillings (drawn from `seed`), each policy driven by the
-    runtime's rules with its own world model reading the dream (`dream.drive`)."""
+    """The judges of `choose` and `select = others | every`: every ensemble member's dream,
+    primed on the same `choose_dreams` training fillings (drawn from `seed`), each policy driven
+    by the runtime's rules with its own world model reading the dream (`dream.drive`)."""
 
     def __init__(self, members: list[Path], data: str | Path, config: AgentConfig,
                  ticks: int) -> None:  # fmt: skip
@@ -980,11 +984,11 @@ def train_agent(
     evals = _read_csv(out / "eval.csv") if resume else []
     best_key = SELECT_KEYS[config.select]
     judge = None
-    if config.select == "others":
+    if config.select in ("others", "every"):
         if len(members) < 2:
             raise ConfigError(
-                f"{model_dir}: select 'others' judges the policy in the other ensemble members' "
-                "dreams, but it holds one world model (train-wm --ensemble K, K >= 2)"
+                f"{model_dir}: select {config.select!r} judges the policy in the ensemble "
+                "members' dreams, but it holds one world model (train-wm --ensemble K, K >= 2)"
             )
         judge = MemberDreams(members, data, config, prime_ticks)
     best_reward = max((e.get(best_key, -np.inf) for e in evals), default=-np.inf)
@@ -1008,8 +1012,13 @@ def train_agent(
         ctrl = WMController(world.model, world.normalizer, actor_from_policy(ppo.policy),
                             entry, config.device)  # fmt: skip
         if judge is not None:
-            others = [j for j in range(len(members)) if j != config.member]
-            row["others_return"] = float(np.mean(judge.returns(ctrl, others)))
+            scored = [j for j in range(len(members))
+                      if config.select == "every" or j != config.member]  # fmt: skip
+            returns = dict(zip(scored, judge.returns(ctrl, scored), strict=True))
+            row["others_return"] = float(np.mean([r for j, r in returns.items()
+                                                  if j != config.member]))  # fmt: skip
+            if config.select == "every":
+                row["all_return"] = float(np.mean(list(returns.values())))
         if config.field_fillings and materials:
             seed = config.seed + 104_729 + len(evals)
             field = evaluate_in_field(ctrl, config, materials, seed, config.w1)
@@ -1076,7 +1085,7 @@ def train_agent(
                     return False
             return True
 
-    if config.select != "dream" and not evals:
+    if config.select in ("field", "others") and not evals:
         evaluate()  # the imitated policy before PPO: a candidate like every later one
     if done_eps < config.episodes:
         timer._mark = time.perf_counter()

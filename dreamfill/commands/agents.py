@@ -70,8 +70,9 @@ def register(app: typer.Typer) -> None:
         ] = "imitate",
         select: Annotated[
             str,
-            typer.Option(help="best/ by the dream's reward, the field's (training piles) or "
-                              "the return in the other ensemble members' dreams (others)"),
+            typer.Option(help="best/ by the dream's reward, the field's (training piles), "
+                              "the return in the other ensemble members' dreams (others) or "
+                              "the mean return in every member's dream (every)"),
         ] = "dream",
         seed: Annotated[int, typer.Option(help="seed")] = 0,
         restarts: Annotated[
