@@ -447,7 +447,8 @@ def test_select_by_the_other_members_dreams(data, ensemble):
 def test_select_by_every_members_dream(data, ensemble):
     """select = every: PPO's evaluations (not the policy before PPO) score the policy by the
     mean of its returns in every member's dream, the followed one included, the same judges
-    (`MemberDreams`) as judge = every; best/ is the highest."""
+    (`MemberDreams`) as judge = every; best/ is the highest. PPO learns exactly what it
+    learns with select = dream: only the choice of best/ differs."""
     from dreamfill.agents.wm import MemberDreams, load_wm_controller, world_members
 
     root, path, _ = data
@@ -465,6 +466,11 @@ def test_select_by_every_members_dream(data, ensemble):
     last = evals.row(-1, named=True)
     assert last["all_return"] == pytest.approx(np.mean(returns), abs=1e-6)
     assert last["others_return"] == pytest.approx(returns[1], abs=1e-6)
+    plain = root / "agent-select-dream"
+    train_agent(ensemble, path, plain, replace(config, select="dream"), progress=False)
+    assert (plain / "curves.csv").read_text() == (out / "curves.csv").read_text()
+    assert pl.read_csv(plain / "eval.csv")["dream_reward"].to_list() == \
+        evals["dream_reward"].to_list()
     with pytest.raises(ConfigError, match="select 'every'"):
         train_agent(root / "wm", path, root / "select-every-single", config, progress=False)
 

@@ -990,7 +990,10 @@ def train_agent(
                 f"{model_dir}: select {config.select!r} judges the policy in the ensemble "
                 "members' dreams, but it holds one world model (train-wm --ensemble K, K >= 2)"
             )
-        judge = MemberDreams(members, data, config, prime_ticks)
+        # Building the judges' models draws from torch's generator: PPO's draws, and so
+        # what it learns, must not depend on which evaluation picks best/.
+        with torch.random.fork_rng():
+            judge = MemberDreams(members, data, config, prime_ticks)
     best_reward = max((e.get(best_key, -np.inf) for e in evals), default=-np.inf)
     data_print = {"source": source, **fingerprint(fills)}
 
