@@ -65,6 +65,8 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
     fit = [e["mass_mape_hdream"] for e in evaluated]
     assert choice["fittest"] == {"member": int(np.argmin(fit)), "validation_mass_mape_hdream": fit}
     assert f"{fit[0]:.2f} / {fit[1]:.2f} %" in report
+    # the warning is there exactly when even the validated member misses the paper's 10.5 %
+    assert ("**Warning:** even that member's dream" in report) == (min(fit) > 10.5)
     assert {r["member"] for r in choice["runs"]} == {choice["fittest"]["member"]}
     assert set(saved["timings"]) >= {"worksite", "label", "explore", "world_model", "wm_controller",
                                      "baseline", "baseline_rl", "field_test_gravel-0-64",

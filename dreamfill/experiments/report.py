@@ -14,9 +14,10 @@ from pathlib import Path
 from dreamfill.experiments.dreamtest import compare
 from dreamfill.field import FIELD_VERSION
 from dreamfill.savedmodel import write_text_atomic
+from dreamfill.worldmodel.evaluate import TARGET_MAPE_PAPER
 
 PAPER = {
-    "mass_mape": "10.5 % on the validation set (§6.1, Fig. 12)",
+    "mass_mape": f"{TARGET_MAPE_PAPER} % on the validation set (§6.1, Fig. 12)",
     "convergence": "~10 000 episodes (§6.2, Fig. 13)",
     "successes": "10/10 for every controller (§6.3, Fig. 14)",
     "ranking": "wm_controller ≈ baseline_rl > baseline; all beat the operator (Fig. 14)",
@@ -283,6 +284,14 @@ def write_report(results: dict, path: Path) -> None:
             lines += ["", f"Every restart trained in member {fit['member']}'s dream: its "
                       "final-mass error at h = dream on the validation set is the lowest "
                       f"(MAPE, member 0 / 1 / …: {mape} %)."]  # fmt: skip
+            best_mape = fit["validation_mass_mape_hdream"][fit["member"]]
+            if best_mape > TARGET_MAPE_PAPER:
+                lines += ["", f"**Warning:** even that member's dream misses the validation "
+                          f"set's weighed masses by {best_mape:.1f} %, more than the paper's "
+                          f"{TARGET_MAPE_PAPER} %. The mass it predicts is the reward PPO "
+                          "maximises: expect PPO to exploit its errors, and trust the field "
+                          "figures above over the dream's (README, \"Which dreams "
+                          "judge\")."]  # fmt: skip
         if fit and restarts["select"] == "all_return":
             lines += ["", "They were judged in every member's dream (the mean of the returns "
                       "above), not in that member's alone: a restart that exploits its "
