@@ -466,6 +466,9 @@ def test_select_by_every_members_dream(data, ensemble):
     last = evals.row(-1, named=True)
     assert last["all_return"] == pytest.approx(np.mean(returns), abs=1e-6)
     assert last["others_return"] == pytest.approx(returns[1], abs=1e-6)
+    # Saving best/ draws from torch's generator too (the actor is rebuilt), so runs whose
+    # best/ is saved at different evaluations part there; here the one evaluation inside
+    # training (at 2 episodes) is both runs' first best/.
     plain = root / "agent-select-dream"
     train_agent(ensemble, path, plain, replace(config, select="dream"), progress=False)
     assert (plain / "curves.csv").read_text() == (out / "curves.csv").read_text()

@@ -208,7 +208,7 @@ def test_presets_are_one_definition():
     assert set(PIPELINE_PRESETS) == {"tiny", "quick", "paper"}
     from dreamfill.logs.worksite import explore_sets
 
-    assert QUICK.world_model == "dream" and QUICK.trials == 10
+    assert QUICK.world_model == "dream" and QUICK.trials == 10 and QUICK.world_model_members == 5
     assert QUICK.explore == explore_sets()
     assert QUICK.materials[0] == "gravel-0-64" and len(QUICK.materials) >= 3
     assert all(m in MATERIALS for p in PIPELINE_PRESETS.values() for m in p.materials)

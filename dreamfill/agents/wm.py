@@ -47,7 +47,10 @@ exploration noise (the mean action) for one episode each (mean reward, predicted
 time), and the same policy runs on the field with the world model beside it on real
 observations (`WMController` through the runtime) on the training data's materials. Both go
 to `eval.csv` and the Fig. 13-style figure: the gap between them is what the agent exploits in
-the dream.
+the dream. `select` picks which evaluation keeps `best/`: the dream's reward (the paper's), the
+field's on the training piles, or the discounted return in the other members' dreams
+(`others`) or in every member's (`every`, `judge = every` applied within the run; on draw 3's
+world model it kept worse policies than the dream's reward, README "Choosing within a run").
 
 **Run directory** (`--out DIR`)::
 
@@ -990,8 +993,9 @@ def train_agent(
                 f"{model_dir}: select {config.select!r} judges the policy in the ensemble "
                 "members' dreams, but it holds one world model (train-wm --ensemble K, K >= 2)"
             )
-        # Building the judges' models draws from torch's generator: PPO's draws, and so
-        # what it learns, must not depend on which evaluation picks best/.
+        # Building the judges' models draws from torch's generator: PPO's draws must not
+        # depend on it. (Saving best/ draws too, so runs under different `select` part at
+        # the first evaluation where only one of them saves best/.)
         with torch.random.fork_rng():
             judge = MemberDreams(members, data, config, prime_ticks)
     best_reward = max((e.get(best_key, -np.inf) for e in evals), default=-np.inf)

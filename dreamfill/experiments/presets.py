@@ -127,11 +127,15 @@ QUICK = PipelinePreset(
     # The recipe: the world model's data and preset, and PPO's settings.
     explore=explore_sets(),
     world_model="dream",
-    world_model_members=3,
+    # Five, not three: which member's dream PPO trains in decides what it learns, and with
+    # two more seeds to choose from the validated member erred less on two draws whose three
+    # erred most (10.9 → 7.4 %, 16.1 → 14.5 %) and their controllers met 5 and 3 of issue 12's
+    # 6 targets where they had met 4 and 2 (README, "Five members").
+    world_model_members=5,
     agent=replace(AGENT_PRESETS["quick"], choose="validated", judge="every"),
 )
 """`make demo`: ~1 000 recorded fillings and 600 of exploring operators with dithered
-commands, the 64-unit residual world model (`dream`) as a 3-member ensemble, PPO (Table 1) for
+commands, the 64-unit residual world model (`dream`) as a 5-member ensemble, PPO (Table 1) for
 10 000 dream episodes from the operators' median command, four seeds, two at a time, all in
 the dream of the member whose dream predicts the validation set's final masses best
 (`AgentConfig.choose = "validated"`), and the one every member's dream rates best on average
