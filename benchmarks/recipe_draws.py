@@ -2,7 +2,7 @@
 
     python benchmarks/recipe_draws.py --run runs/demo --seeds 1 2 --choose fittest validated \
         --out runs/draws [--preset quick] [--json out.json] [--train dream_mass=1.0 ...] \
-        [--agent 'reward_mass="mean"' ...] [--explore 200]
+        [--agent 'reward_mass="mean"' ...] [--explore 200] [--members 5]
 
 What one `make demo` measures is one draw: the world model's and PPO's seeds decide which
 member's dream PPO trains in and what it learns to exploit there. For each seed S and rule R
@@ -27,6 +27,7 @@ import tomllib
 from dataclasses import replace
 from pathlib import Path
 
+from dreamfill.errors import ConfigError
 from dreamfill.experiments.pipeline import run_pipeline
 from dreamfill.experiments.presets import pipeline_preset
 from dreamfill.logs.worksite import explore_sets
@@ -67,6 +68,8 @@ def main() -> None:
                    help="world-model [train] fields on top of the preset's (TOML values)")
     p.add_argument("--agent", nargs="*", default=[], metavar="KEY=VALUE",
                    help="AgentConfig fields on top of the preset's (TOML values)")
+    p.add_argument("--members", type=int, default=None, metavar="K",
+                   help="world-model ensemble members (default: the preset's)")
     p.add_argument("--explore", type=int, default=None, metavar="N",
                    help="fillings per exploring set (logs.worksite.explore_sets; default: the "
                         "preset's). The explore stage then reruns in each draw")
@@ -79,6 +82,12 @@ def main() -> None:
                 f"values (reward_mass=\"mean\", episodes=3000): {err}")
     if args.explore is not None:
         base = replace(base, explore=explore_sets(args.explore))
+    if args.members is not None:
+        base = replace(base, world_model_members=args.members)
+    try:
+        base.check()
+    except ConfigError as err:
+        p.error(str(err))
     rows = []
     for s in args.seeds:
         presets = args.out / f"seed-{s}-world-model.toml"  # one path: one world-model stage

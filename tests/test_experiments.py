@@ -42,9 +42,11 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
         assert 0 <= r["return_mean"] <= r["successes"] / r["trials"]
     assert saved["world_model"]["mass_mape"] > 0
     members = saved["world_model"]["members"]  # each member of the ensemble evaluated
-    assert [e["member"] for e in members] == [0, 1] and members[0]["mass_mape"] == pytest.approx(
-        saved["world_model"]["mass_mape"]
-    )
+    first = [e["mass_mape_hdream"] for e in members[: TINY.world_model_members]]
+    # the members added where none of the first is within the paper's 10.5 % on validation
+    k = TINY.world_model_members + (TINY.world_model_more if min(first) > 10.5 else 0)
+    assert [e["member"] for e in members] == list(range(k))
+    assert members[0]["mass_mape"] == pytest.approx(saved["world_model"]["mass_mape"])
     report = (out / "report.md").read_text()
     assert "ensemble members" in report
     # the models, and so every controller figure, depend on the CPU's kernels: both name them
@@ -54,7 +56,7 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
     assert "PPO restarts, the controller chosen by `all_return`" in report
     assert "judged in every member's dream" in report
     assert TINY.explore  # the exploring operators' stage runs too
-    for k in range(TINY.world_model_members):  # an ensemble, as quick's
+    for k in range(len(members)):  # an ensemble, as quick's
         wm_meta = json.loads((out / f"models/world_model/member-{k}/best/meta.json").read_text())
         assert "explore-" in json.dumps(wm_meta)  # the world model learnt from them
     choice = json.loads((out / "models/wm_controller/restarts.json").read_text())
@@ -74,6 +76,27 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
     assert set(saved["dream_test"]["gravel-0-64"]) == set(CONTROLLERS)
     assert "![Fig. 14-like, gravel-0-64](field_test/gravel-0-64/fig14.png)" in report
     assert "10.5 %" in report  # the paper's figure beside ours
+
+
+def test_world_model_grows_where_no_member_meets_the_validation_mape(tiny, tmp_path):
+    """world_model_more: members are added (the next seeds) when the best of the first misses
+    the validation masses by more than world_model_more_above; the first stay as trained."""
+    import dataclasses
+
+    from dreamfill.experiments.pipeline import _world_model
+    from dreamfill.worldmodel.checkpoint import world_members
+
+    out, _ = tiny
+    data = [out / "data" / "fills.parquet", *sorted((out / "data").glob("explore-*.parquet"))]
+    grows = dataclasses.replace(TINY, world_model_more_above=0.0)  # no member meets 0 %
+    _world_model(grows, data, tmp_path / "wm", False, 1, out / "data" / "validation.parquet",
+                 log=lambda *_: None)  # fmt: skip
+    k = TINY.world_model_members
+    assert len(world_members(tmp_path / "wm")) == k + TINY.world_model_more
+    for j in range(k):  # the first members are those of the pipeline run (same seeds, data)
+        a = (tmp_path / "wm" / f"member-{j}" / "best" / "weights.pt").read_bytes()
+        assert a == (out / "models" / "world_model" / f"member-{j}" / "best" /
+                     "weights.pt").read_bytes()  # fmt: skip
 
 
 def test_rerun_does_no_work(tiny):
@@ -208,7 +231,8 @@ def test_presets_are_one_definition():
     assert set(PIPELINE_PRESETS) == {"tiny", "quick", "paper"}
     from dreamfill.logs.worksite import explore_sets
 
-    assert QUICK.world_model == "dream" and QUICK.trials == 10 and QUICK.world_model_members == 5
+    assert QUICK.world_model == "dream" and QUICK.trials == 10
+    assert (QUICK.world_model_members, QUICK.world_model_more) == (3, 2)
     assert QUICK.explore == explore_sets()
     assert QUICK.materials[0] == "gravel-0-64" and len(QUICK.materials) >= 3
     assert all(m in MATERIALS for p in PIPELINE_PRESETS.values() for m in p.materials)
@@ -271,7 +295,9 @@ def test_choosing_in_other_members_dreams_needs_an_ensemble():
         with pytest.raises(ConfigError, match="world_model_members >= 2"):
             bad.check()
     one = dataclasses.replace(TINY.agent, judge="member")  # validated, its own judge: one model
-    dataclasses.replace(TINY, world_model_members=1, agent=one).check()
+    with pytest.raises(ConfigError, match="world_model_more"):  # members added to one model
+        dataclasses.replace(TINY, world_model_members=1, agent=one).check()
+    dataclasses.replace(TINY, world_model_members=1, world_model_more=0, agent=one).check()
 
 
 def test_explore_sets_of_one_material_are_refused():

@@ -235,3 +235,26 @@ def test_mean_mass_is_every_members_mass_on_the_followed_dream(dfills, norm):
             assert m["predicted_mass"] == pytest.approx(f["predicted_mass"] + half_std, rel=1e-5)
     with pytest.raises(ConfigError, match="mass"):
         BatchedDreamEnv(2, [a, b], dfills, normalizer=norm, mass="median")
+
+
+def test_an_ensemble_grows_with_the_next_seeds_and_keeps_its_members(fills, tmp_path):
+    """grow: a finished 2-member ensemble resumed as 3 trains member 2 alone (seed + 2, the
+    same split); members 0 and 1 stay as they were. Without grow it is refused."""
+    import json
+
+    _ens(fills, tmp_path / "ens", k=2)
+    before = [_weights(tmp_path / "ens" / f"member-{j}" / "last") for j in range(2)]
+    with pytest.raises(CheckpointError, match="same --ensemble"):
+        _ens(fills, tmp_path / "ens", k=3, resume=True)
+    grown = _ens(fills, tmp_path / "ens", k=3, resume=True, grow=True)
+    assert len(grown) == 3 and all(r.finished for r in grown)
+    doc = json.loads((tmp_path / "ens" / "ensemble.json").read_text())
+    assert doc["members"] == ["member-0", "member-1", "member-2"]
+    assert doc["seeds"] == [CFG.seed, CFG.seed + 1, CFG.seed + 2]
+    for j, w in enumerate(before):
+        after = _weights(tmp_path / "ens" / f"member-{j}" / "last")
+        assert all(torch.equal(w[k], after[k]) for k in w)
+    three = _ens(fills, tmp_path / "three", k=3)  # the same third member as trained at once
+    a, b = _weights(tmp_path / "three" / "member-2" / "last"), _weights(tmp_path / "ens" /
+                                                                         "member-2" / "last")
+    assert all(torch.equal(a[k], b[k]) for k in a) and three[2].finished

@@ -251,7 +251,7 @@ AGENT_PRESETS: dict[str, AgentConfig] = {
     # 6.2 t in the field (2.7, 7.5 and 3.5 s; dream 6.6, 7.9 and 6.8 t): the dream's reward
     # ranked them as the field does, so the dream alone picks the run. On field 2.2 the own
     # dream ranked them against the field; the quick pipeline trains and chooses on a
-    # 3-member ensemble (`choose`, experiments.presets.QUICK). 10 000 episodes, not 3 000 (1.5
+    # 5-member ensemble (`choose`, experiments.presets.QUICK). 10 000 episodes, not 3 000 (1.5
     # min on one core; 10 000 take about 3 min beside a second run): on the
     # demo's ensemble (field 2.2) the field's mass on the training piles still rose after
     # 3 000, from 6.67 t to 7.03 t at 10 000 (mean of ten seeds' evaluations, 6 fillings
@@ -644,17 +644,11 @@ def member_fit(
     if choose == "fittest":
         name, values = "held_out_free_rmse", [held_out_free_rmse(m) for m in members]
     elif choose == "validated":
-        from dreamfill.worldmodel.checkpoint import check_data_signals
-        from dreamfill.worldmodel.evaluate import dream_mass_mape
+        from dreamfill.worldmodel.evaluate import members_mass_mape
 
         if validation is None:
             raise ConfigError("choose 'validated' needs a validation set (--validation FILE)")
-        values = []
-        for m in members:
-            ckpt = load_checkpoint(m)
-            fills = check_data_signals(ckpt, validation)
-            values.append(dream_mass_mape(ckpt.model, ckpt.normalizer, fills, str(validation)))
-        name = "validation_mass_mape_hdream"
+        name, values = "validation_mass_mape_hdream", members_mass_mape(members, validation)
     else:
         return None
     return {"member": int(np.argmin(values)), name: values}

@@ -90,20 +90,38 @@ def world_model_configs(preset: PipelinePreset):
 
 
 def _world_model(preset: PipelinePreset, data: list[Path], out: Path, resume: bool,
-                 jobs: int = 1) -> None:  # fmt: skip
+                 jobs: int = 1, validation: Path | None = None,
+                 log=print) -> None:  # fmt: skip
+    """Train the preset's world model (or ensemble); with `world_model_more`, add members
+    when none of the first predicts `validation`'s final masses within the paper's MAPE."""
     from dreamfill.logs.fills import read_fills
+    from dreamfill.worldmodel.checkpoint import world_members
+    from dreamfill.worldmodel.evaluate import members_mass_mape
     from dreamfill.worldmodel.presets import preset_toml
     from dreamfill.worldmodel.train import combine_fills, train, train_ensemble
 
     model_cfg, train_cfg = world_model_configs(preset)
     fills = combine_fills([read_fills(p) for p in data])
-    kwargs = {"resume": resume, "source": " + ".join(map(str, data)),
+    kwargs = {"source": " + ".join(map(str, data)),
               "extra": {"preset": str(preset.world_model)}}  # fmt: skip
-    if preset.world_model_members > 1:
-        train_ensemble(fills, model_cfg, train_cfg, out, preset.world_model_members, jobs=jobs,
-                       **kwargs)  # fmt: skip
+    k = preset.world_model_members
+    if k == 1:
+        train(fills, model_cfg, train_cfg, out, resume=resume, **kwargs)
     else:
-        train(fills, model_cfg, train_cfg, out, **kwargs)
+        grown = resume and len(world_members(out)) > k  # a run that had grown already
+        if not grown:
+            train_ensemble(fills, model_cfg, train_cfg, out, k, jobs=jobs, resume=resume,
+                           **kwargs)  # fmt: skip
+        if preset.world_model_more and validation is not None:
+            mapes = members_mass_mape(world_members(out)[:k], validation)
+            if min(mapes) > preset.world_model_more_above:
+                more = preset.world_model_more
+                log(f"world_model: the best of {k} members misses the validation masses by "
+                    f"{min(mapes):.1f} % (> {preset.world_model_more_above} %): {more} more "
+                    "members")
+                train_ensemble(fills, model_cfg, train_cfg, out, k + more,
+                               jobs=_at_once(jobs, more), resume=True, grow=True,
+                               **kwargs)  # fmt: skip
     (out / "preset.toml").write_text(preset_toml(model_cfg, train_cfg))
 
 
@@ -167,6 +185,9 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
     # The key of one world model stays what it was before ensembles (its stamp stays valid).
     k = preset.world_model_members
     members = {"members": k} if k > 1 else {}
+    more = ({"more": preset.world_model_more, "above": preset.world_model_more_above}
+            if preset.world_model_more else {})  # fmt: skip
+    grow_on = [val] if more else []  # the validation set decides whether members are added
     validated = [val] if preset.agent.choose == "validated" else []  # what picks the member
 
     def on_field(config):
@@ -187,8 +208,10 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
                      preset.explore, explore, strict=True)], jobs))]
           if explore else []),
         Stage("world_model", {"preset": preset.world_model, "model": model_cfg,
-                              "train": train_cfg, **members}, [fills, *explore], [wm],
-              lambda resume: _world_model(preset, [fills, *explore], wm, resume, _at_once(jobs, k)),
+                              "train": train_cfg, **members, **more},
+              [fills, *explore, *grow_on], [wm],
+              lambda resume: _world_model(preset, [fills, *explore], wm, resume,
+                                          _at_once(jobs, k), val if more else None),
               checkpoint=wm / ("ensemble.json" if members else "last/meta.json")),
         Stage("eval_wm", EvalConfig(), [wm, val], [out / "eval_wm"],
               lambda _: _eval_wm(wm, val, out / "eval_wm")),

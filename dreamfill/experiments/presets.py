@@ -21,6 +21,7 @@ from dreamfill.agents.wm import AGENT_PRESETS, AgentConfig
 from dreamfill.errors import ConfigError
 from dreamfill.logs.worksite import PRESETS as WORKSITE_PRESETS
 from dreamfill.logs.worksite import FillsConfig, WorksiteConfig, explore_sets
+from dreamfill.worldmodel.evaluate import TARGET_MAPE_PAPER
 
 TEST_MATERIAL = "gravel-0-64"
 """The paper's test pile (§5.4): the field test, the fine-tune and Fig. 14–15 use it."""
@@ -46,6 +47,14 @@ class PipelinePreset:
     """World models trained (`train-wm --ensemble K`: seeds seed … seed + K − 1, one split);
     with K ≥ 2, `DIR/models/world_model/` is the ensemble directory, from which `agent.choose`
     picks the dreams PPO trains and is judged in."""
+    world_model_more: int = 0
+    """Members added (the next seeds) when none of the first `world_model_members` predicts
+    the validation set's final masses within the paper's 10.5 % (h = dream MAPE, the figure
+    `agent.choose = "validated"` picks the member by): which member's dream PPO trains in
+    decides what it learns, and a poor member's dream is exploited. 0: never."""
+    world_model_more_above: float = TARGET_MAPE_PAPER
+    """The validation h = dream MAPE [%] above which `world_model_more` members are added (the
+    paper's, §6.1)."""
     agent: AgentConfig = field(default_factory=AgentConfig)
     """PPO in the dream (train-agent)."""
     validation: FillsConfig = FillsConfig(machine="validation", operator="op-v",
@@ -80,6 +89,9 @@ class PipelinePreset:
             raise ConfigError(f"preset {self.name}: trials and dreams must be positive")
         if self.world_model_members < 1:
             raise ConfigError(f"preset {self.name}: world_model_members must be >= 1")
+        if self.world_model_more < 0 or (self.world_model_more and self.world_model_members < 2):
+            raise ConfigError(f"preset {self.name}: world_model_more must be >= 0, and adds "
+                              "members to an ensemble (world_model_members >= 2)")
         if self.agent.choose in ("others", "all") and self.world_model_members < 2:
             raise ConfigError(
                 f"preset {self.name}: agent.choose {self.agent.choose!r} needs "
@@ -105,6 +117,7 @@ TINY = PipelinePreset(
     world_model="dream",
     world_model_epochs=1,
     world_model_members=2,
+    world_model_more=1,
     agent=AgentConfig(episodes=16, n_envs=4, n_steps=32, eval_every=16, eval_dreams=4,
                       field_fillings=1, restarts=2, choose="validated", judge="every",
                       choose_dreams=4),  # fmt: skip
@@ -127,15 +140,18 @@ QUICK = PipelinePreset(
     # The recipe: the world model's data and preset, and PPO's settings.
     explore=explore_sets(),
     world_model="dream",
-    # Five, not three: which member's dream PPO trains in decides what it learns, and with
-    # two more seeds to choose from the validated member erred less on two draws whose three
-    # erred most (10.9 → 7.4 %, 16.1 → 14.5 %) and their controllers met 5 and 3 of issue 12's
-    # 6 targets where they had met 4 and 2 (README, "Five members").
-    world_model_members=5,
+    # Three, and two more where none of the three is within the paper's 10.5 % on the
+    # validation set: on two draws whose three erred most the validated member went from 10.9
+    # to 7.4 % and from 16.1 to 14.5 %, and their controllers met 5 and 3 of issue 12's 6
+    # targets where they had met 4 and 2; the demo's three (7.6 % at best) need none, and five
+    # cost it 243 s (README, "Five members").
+    world_model_members=3,
+    world_model_more=2,
     agent=replace(AGENT_PRESETS["quick"], choose="validated", judge="every"),
 )
 """`make demo`: ~1 000 recorded fillings and 600 of exploring operators with dithered
-commands, the 64-unit residual world model (`dream`) as a 5-member ensemble, PPO (Table 1) for
+commands, the 64-unit residual world model (`dream`) as a 3-member ensemble (5 where none of
+the three is within 10.5 % on the validation set), PPO (Table 1) for
 10 000 dream episodes from the operators' median command, four seeds, two at a time, all in
 the dream of the member whose dream predicts the validation set's final masses best
 (`AgentConfig.choose = "validated"`), and the one every member's dream rates best on average

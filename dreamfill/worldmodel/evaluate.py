@@ -244,6 +244,19 @@ def dream_mass_mape(model: WorldModel, normalizer, fills: pl.DataFrame, name: st
     return evaluate(model, normalizer, fills, name)[2]["mass"]["mape_hdream"]
 
 
+def members_mass_mape(members, validation) -> list[float]:
+    """`dream_mass_mape` of each world model (checkpoint directories `members`) on the fills
+    file `validation`: what `choose = "validated"` picks the member by."""
+    from dreamfill.worldmodel.checkpoint import check_data_signals, load_checkpoint
+
+    values = []
+    for member in members:
+        ckpt = load_checkpoint(member)
+        fills = check_data_signals(ckpt, validation)
+        values.append(dream_mass_mape(ckpt.model, ckpt.normalizer, fills, str(validation)))
+    return values
+
+
 def metrics(seqs: Sequences, result: dict, preset_target_mape: float | None = None) -> dict:
     """RMSE per signal and horizon (units and relative to the signal's spread), mass MAPE."""
     truth = [seqs.obs[seqs.offsets[i] : seqs.offsets[i + 1]].numpy() for i in range(len(seqs))]

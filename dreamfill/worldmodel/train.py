@@ -803,6 +803,7 @@ def train_ensemble(
     log=print,
     extra: dict | None = None,
     jobs: int = 1,
+    grow: bool = False,
     **kwargs,
 ) -> list[TrainResult]:
     """Train `members` world models into one ensemble directory `out`.
@@ -811,7 +812,9 @@ def train_ensemble(
     checkpoint errors) with seed `config.seed + k`; all share the split (and so the
     normaliser) of `config.seed`. With `config.bootstrap` each trains on its own bootstrap
     resample. `out/ensemble.json` lists the members; `resume` continues every member where it
-    stopped (finished ones return at once). Members are trained one after another, or `jobs`
+    stopped (finished ones return at once); with `grow` it may also add members to a smaller
+    ensemble (the new ones with the next seeds, the split unchanged). Members are trained one
+    after another, or `jobs`
     at a time in processes that share this process's torch threads (each member's numbers
     are those of a lone run with that many threads): PyTorch's fused LSTM per member is
     faster on CPU than one batched module stepped in Python (see the ensemble benchmark in
@@ -819,6 +822,7 @@ def train_ensemble(
     """
     import json
 
+    from dreamfill.savedmodel import write_json_atomic
     from dreamfill.worldmodel.checkpoint import ENSEMBLE, ensemble_members
 
     if members < 1:
@@ -833,24 +837,25 @@ def train_ensemble(
                 f"{out}: already holds an ensemble; pass --resume to continue it or choose "
                 "another --out"
             )
-        if existing != names:
+        if existing != names and not (grow and existing == names[: len(existing)]):
             raise CheckpointError(
                 f"{index}: lists members {existing}, but {members} were asked for; resume "
                 "with the same --ensemble"
             )
+        if existing != names:  # grown: list every member, the old ones' seeds and split kept
+            doc = json.loads(index.read_text())
+            write_json_atomic(index, doc | {"members": names,
+                                            "seeds": [config.seed + k for k in range(members)]})
     elif resume:
         raise CheckpointError(f"{index}: missing, nothing to resume")
     else:
         out.mkdir(parents=True, exist_ok=True)
-        doc = {
+        write_json_atomic(index, {
             "members": names,
             "seeds": [config.seed + k for k in range(members)],
             "split_seed": config.split_seed_used,
             "bootstrap": config.bootstrap,
-        }
-        tmp = index.with_name(f".{index.name}.tmp")
-        tmp.write_text(json.dumps(doc, indent=2) + "\n")
-        tmp.replace(index)
+        })  # fmt: skip
     split_seed = config.split_seed_used
     runs = []
     for k, name in enumerate(names):
