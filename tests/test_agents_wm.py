@@ -428,20 +428,26 @@ def test_reward_mass_mean_trains_and_judges_on_every_members_mass(data, ensemble
     assert not (tmp_path / "bad").exists()
 
 
+def _train_selected(data, ensemble, select: str):
+    """A tiny PPO run on the 2-member ensemble with `best/` picked by `select`; (config, run
+    directory, eval.csv, best/'s evaluation). One world model is refused."""
+    root, path, _ = data
+    out = root / f"agent-select-{select}"
+    config = AgentConfig(episodes=4, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
+                         field_fillings=0, select=select, choose_dreams=3)  # fmt: skip
+    train_agent(ensemble, path, out, config, progress=False)
+    best = json.loads((out / "best" / "meta.json").read_text())["eval"]
+    with pytest.raises(ConfigError, match=f"select '{select}'"):
+        train_agent(root / "wm", path, root / f"select-{select}-single", config, progress=False)
+    return config, out, pl.read_csv(out / "eval.csv"), best
+
+
 def test_select_by_the_other_members_dreams(data, ensemble):
     """select = others: every evaluation (the policy before PPO included) scores the policy in
-    the other member's dream; best/ is the highest. One world model is refused."""
-    root, path, _ = data
-    out = root / "agent-select-others"
-    config = AgentConfig(episodes=4, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
-                         field_fillings=0, select="others", choose_dreams=3)  # fmt: skip
-    train_agent(ensemble, path, out, config, progress=False)
-    evals = pl.read_csv(out / "eval.csv")
+    the other member's dream; best/ is the highest."""
+    _, _, evals, best = _train_selected(data, ensemble, "others")
     assert evals["episodes"].to_list() == [0, 2, 4]
-    best = json.loads((out / "best" / "meta.json").read_text())
-    assert best["eval"]["others_return"] == evals["others_return"].max()
-    with pytest.raises(ConfigError, match="select 'others'"):
-        train_agent(root / "wm", path, root / "select-others-single", config, progress=False)
+    assert best["others_return"] == evals["others_return"].max()
 
 
 def test_select_by_every_members_dream(data, ensemble):
@@ -452,20 +458,17 @@ def test_select_by_every_members_dream(data, ensemble):
     from dreamfill.agents.wm import MemberDreams, load_wm_controller, world_members
 
     root, path, _ = data
-    out = root / "agent-select-every"
-    config = AgentConfig(episodes=4, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
-                         field_fillings=0, select="every", choose_dreams=3)  # fmt: skip
-    train_agent(ensemble, path, out, config, progress=False)
-    evals = pl.read_csv(out / "eval.csv")
+    config, out, evals, best = _train_selected(data, ensemble, "every")
     assert evals["episodes"].to_list() == [2, 4]
-    best = json.loads((out / "best" / "meta.json").read_text())["eval"]
     assert best["all_return"] == evals["all_return"].max()
     members = world_members(ensemble)
-    judge = MemberDreams(members, path, config, load_wm_controller(out / "last").entry.ticks)
-    returns = judge.returns(load_wm_controller(out / "last"), [0, 1])
+    last_ctrl = load_wm_controller(out / "last")
+    judge = MemberDreams(members, path, config, last_ctrl.entry.ticks)
+    returns = judge.returns(last_ctrl, list(range(len(members))))
     last = evals.row(-1, named=True)
     assert last["all_return"] == pytest.approx(np.mean(returns), abs=1e-6)
-    assert last["others_return"] == pytest.approx(returns[1], abs=1e-6)
+    # member 0 is the one followed
+    assert last["others_return"] == pytest.approx(np.mean(returns[1:]), abs=1e-6)
     # Saving best/ draws from torch's generator too (the actor is rebuilt), so runs whose
     # best/ is saved at different evaluations part there; here the one evaluation inside
     # training (at 2 episodes) is both runs' first best/.
@@ -474,8 +477,6 @@ def test_select_by_every_members_dream(data, ensemble):
     assert (plain / "curves.csv").read_text() == (out / "curves.csv").read_text()
     assert pl.read_csv(plain / "eval.csv")["dream_reward"].to_list() == \
         evals["dream_reward"].to_list()
-    with pytest.raises(ConfigError, match="select 'every'"):
-        train_agent(root / "wm", path, root / "select-every-single", config, progress=False)
 
 
 def test_member_picks_the_world_model_the_policy_runs_beside(data, ensemble):

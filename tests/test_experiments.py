@@ -13,6 +13,7 @@ from dreamfill.experiments.pipeline import run_pipeline
 from dreamfill.experiments.presets import PIPELINE_PRESETS, QUICK, TINY
 from dreamfill.experiments.stages import STAMPS, Stage, run_stage
 from dreamfill.field import MACHINES, MATERIALS
+from dreamfill.worldmodel.evaluate import TARGET_MAPE_PAPER
 
 CONTROLLERS = ("operator", "baseline", "baseline_rl", "wm_controller")
 
@@ -44,7 +45,8 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
     members = saved["world_model"]["members"]  # each member of the ensemble evaluated
     first = [e["mass_mape_hdream"] for e in members[: TINY.world_model_members]]
     # the members added where none of the first is within the paper's 10.5 % on validation
-    k = TINY.world_model_members + (TINY.world_model_more if min(first) > 10.5 else 0)
+    grows = min(first) > TINY.world_model_more_above
+    k = TINY.world_model_members + (TINY.world_model_more if grows else 0)
     assert [e["member"] for e in members] == list(range(k))
     assert members[0]["mass_mape"] == pytest.approx(saved["world_model"]["mass_mape"])
     report = (out / "report.md").read_text()
@@ -68,7 +70,7 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
     assert choice["fittest"] == {"member": int(np.argmin(fit)), "validation_mass_mape_hdream": fit}
     assert f"{fit[0]:.2f} / {fit[1]:.2f} %" in report
     # the warning is there exactly when even the validated member misses the paper's 10.5 %
-    assert ("**Warning:** even that member's dream" in report) == (min(fit) > 10.5)
+    assert ("**Warning:** even that member's dream" in report) == (min(fit) > TARGET_MAPE_PAPER)
     assert {r["member"] for r in choice["runs"]} == {choice["fittest"]["member"]}
     assert set(saved["timings"]) >= {"worksite", "label", "explore", "world_model", "wm_controller",
                                      "baseline", "baseline_rl", "field_test_gravel-0-64",
@@ -298,6 +300,9 @@ def test_choosing_in_other_members_dreams_needs_an_ensemble():
     with pytest.raises(ConfigError, match="world_model_more"):  # members added to one model
         dataclasses.replace(TINY, world_model_members=1, agent=one).check()
     dataclasses.replace(TINY, world_model_members=1, world_model_more=0, agent=one).check()
+    for above in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="world_model_more_above must be a MAPE"):
+            dataclasses.replace(TINY, world_model_more_above=above).check()
 
 
 def test_explore_sets_of_one_material_are_refused():

@@ -50,7 +50,7 @@ to `eval.csv` and the Fig. 13-style figure: the gap between them is what the age
 the dream. `select` picks which evaluation keeps `best/`: the dream's reward (the paper's), the
 field's on the training piles, or the discounted return in the other members' dreams
 (`others`) or in every member's (`every`, `judge = every` applied within the run; on draw 3's
-world model it kept worse policies than the dream's reward, README "Choosing within a run").
+world model it kept worse policies than the dream's reward, README "Five members").
 
 **Run directory** (`--out DIR`)::
 
@@ -251,7 +251,7 @@ AGENT_PRESETS: dict[str, AgentConfig] = {
     # 6.2 t in the field (2.7, 7.5 and 3.5 s; dream 6.6, 7.9 and 6.8 t): the dream's reward
     # ranked them as the field does, so the dream alone picks the run. On field 2.2 the own
     # dream ranked them against the field; the quick pipeline trains and chooses on a
-    # 5-member ensemble (`choose`, experiments.presets.QUICK). 10 000 episodes, not 3 000 (1.5
+    # 3-member ensemble (`choose`, experiments.presets.QUICK). 10 000 episodes, not 3 000 (1.5
     # min on one core; 10 000 take about 3 min beside a second run): on the
     # demo's ensemble (field 2.2) the field's mass on the training piles still rose after
     # 3 000, from 6.67 t to 7.03 t at 10 000 (mean of ten seeds' evaluations, 6 fillings

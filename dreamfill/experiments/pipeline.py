@@ -92,8 +92,9 @@ def world_model_configs(preset: PipelinePreset):
 def _world_model(preset: PipelinePreset, data: list[Path], out: Path, resume: bool,
                  jobs: int = 1, validation: Path | None = None,
                  log=print) -> None:  # fmt: skip
-    """Train the preset's world model (or ensemble); with `world_model_more`, add members
-    when none of the first predicts `validation`'s final masses within the paper's MAPE."""
+    """Train the preset's world model (or ensemble) on `jobs` cores; with
+    `world_model_more`, add members when none of the first predicts `validation`'s final
+    masses within `world_model_more_above`."""
     from dreamfill.logs.fills import read_fills
     from dreamfill.worldmodel.checkpoint import world_members
     from dreamfill.worldmodel.evaluate import members_mass_mape
@@ -110,8 +111,8 @@ def _world_model(preset: PipelinePreset, data: list[Path], out: Path, resume: bo
     else:
         grown = resume and len(world_members(out)) > k  # a run that had grown already
         if not grown:
-            train_ensemble(fills, model_cfg, train_cfg, out, k, jobs=jobs, resume=resume,
-                           **kwargs)  # fmt: skip
+            train_ensemble(fills, model_cfg, train_cfg, out, k, jobs=_at_once(jobs, k),
+                           resume=resume, **kwargs)  # fmt: skip
         if preset.world_model_more and validation is not None:
             mapes = members_mass_mape(world_members(out)[:k], validation)
             if min(mapes) > preset.world_model_more_above:
@@ -210,8 +211,8 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
         Stage("world_model", {"preset": preset.world_model, "model": model_cfg,
                               "train": train_cfg, **members, **more},
               [fills, *explore, *grow_on], [wm],
-              lambda resume: _world_model(preset, [fills, *explore], wm, resume,
-                                          _at_once(jobs, k), val if more else None),
+              lambda resume: _world_model(preset, [fills, *explore], wm, resume, jobs,
+                                          val if more else None),
               checkpoint=wm / ("ensemble.json" if members else "last/meta.json")),
         Stage("eval_wm", EvalConfig(), [wm, val], [out / "eval_wm"],
               lambda _: _eval_wm(wm, val, out / "eval_wm")),

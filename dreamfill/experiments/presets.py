@@ -92,6 +92,9 @@ class PipelinePreset:
         if self.world_model_more < 0 or (self.world_model_more and self.world_model_members < 2):
             raise ConfigError(f"preset {self.name}: world_model_more must be >= 0, and adds "
                               "members to an ensemble (world_model_members >= 2)")
+        if not 0 <= self.world_model_more_above < float("inf"):
+            raise ConfigError(f"preset {self.name}: world_model_more_above must be a MAPE in "
+                              f"percent, >= 0 and finite, got {self.world_model_more_above!r}")
         if self.agent.choose in ("others", "all") and self.world_model_members < 2:
             raise ConfigError(
                 f"preset {self.name}: agent.choose {self.agent.choose!r} needs "
@@ -144,7 +147,7 @@ QUICK = PipelinePreset(
     # validation set: on two draws whose three erred most the validated member went from 10.9
     # to 7.4 % and from 16.1 to 14.5 %, and their controllers met 5 and 3 of issue 12's 6
     # targets where they had met 4 and 2; the demo's three (7.6 % at best) need none, and five
-    # cost it 243 s (README, "Five members").
+    # cost it 244 s (README, "Five members").
     world_model_members=3,
     world_model_more=2,
     agent=replace(AGENT_PRESETS["quick"], choose="validated", judge="every"),
