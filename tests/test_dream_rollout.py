@@ -127,3 +127,36 @@ def test_dream_env_reports_no_disagreement_for_one_model(fills, norm):
     _, _, _, _, info = env.step(np.array([0.5, 0.0, 0.5]))
     assert info["member"] == 0 and info["disagreement_x"] == 0.0 and info["disagreement_m"] == 0
     assert info["loading_time"] > DT and THETA_TILT_EXIT > 0
+
+
+@pytest.mark.parametrize("residual", [False, True])
+def test_the_dream_shows_what_the_sensors_can_read(fills, norm, residual):
+    """A prediction beyond a signal's range (a mixture's tail, a model off its data) is held
+    at the range's limit, as a sensor saturates and the field clips; inside it, untouched."""
+    from dreamfill.signals import OBS_HIGH, OBS_LOW
+
+    model = random_model(hidden=16, seed=4, residual=residual)
+    v, f_lift = OBSERVATIONS.index("v"), OBSERVATIONS.index("f_lift")
+    with torch.no_grad():
+        model.head.bias.zero_()
+        for j in range(model.config.n_mixtures):  # every component's μ far off for v, f_lift
+            mu = model.config.n_mixtures + j * 7  # head layout: π logits, then μ per component
+            model.head.bias[mu + v] = 1e4
+            model.head.bias[mu + f_lift] = -1e4
+    roll = Rollout(model, norm, 0.0)
+    seqs = Sequences(fills, norm)
+    batch = seqs.batch(np.arange(2))
+    with torch.no_grad():
+        h, c, x_last, mix = roll.prime(batch.inputs[:, :5], np.array([5, 5]))
+        x, _ = roll.first(x_last, mix, None, None)
+        buf = roll.buffer(2)
+        buf[:, : roll.hidden_size] = h
+        buf[:, roll.hidden_size :] = batch.inputs[:, 5]
+        buf[:, roll.hidden_size : roll.hidden_size + 6] = x
+        c = roll.lstm_step(buf, c)
+        x2, _, _ = roll.predict(buf[:, : roll.hidden_size], x, None, None)
+    for xs in (x, x2):
+        obs = norm.decode_obs(xs).numpy()
+        np.testing.assert_allclose(obs[:, v], OBS_HIGH[v], rtol=1e-5)
+        np.testing.assert_allclose(obs[:, f_lift], OBS_LOW[f_lift], rtol=1e-5)
+        assert ((obs >= OBS_LOW - 1e-3) & (obs <= OBS_HIGH + 1e-3)).all()

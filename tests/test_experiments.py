@@ -229,6 +229,30 @@ def test_dream_test_takes_each_dream_where_it_ends(tiny):
         np.testing.assert_allclose(together[key], [a[key][0] for a in alone], rtol=1e-4)
 
 
+def test_dream_runs_flag_dreams_at_the_sensors_limits(tiny, monkeypatch):
+    """`run_in_dream` marks a dream whose x̂ reaches a limit of the sensors' range before it
+    ends: with the limits it checks moved far outside the range the dream is held to, none
+    does; shrunk to nothing, every one does."""
+    import dreamfill.dream.drive as drive
+    from dreamfill.dream.core import Dreamer, load_world
+    from dreamfill.dream.priming import build_priming_set
+    from dreamfill.experiments.fieldtest import load_controllers
+
+    out, _ = tiny
+    ctrl = load_controllers(("baseline",), out / "models", "op-a", 0)["baseline"]
+    worlds, norm, name = load_world(out / "models" / "world_model", device="cpu")
+    priming = build_priming_set(out / "data" / "validation.parquet", norm, material="gravel-0-64")
+    dreamer = Dreamer(worlds, norm, priming, 0.0, name)
+    fills = np.arange(min(len(priming), 4))
+    low, high = drive.OBS_LOW, drive.OBS_HIGH
+    monkeypatch.setattr(drive, "OBS_LOW", low - 1e6)
+    monkeypatch.setattr(drive, "OBS_HIGH", high + 1e6)
+    assert not drive.run_in_dream(ctrl, dreamer, fills, 0)["runaway"].any()
+    monkeypatch.setattr(drive, "OBS_LOW", low)
+    monkeypatch.setattr(drive, "OBS_HIGH", low)
+    assert drive.run_in_dream(ctrl, dreamer, fills, 0)["runaway"].all()
+
+
 def test_presets_are_one_definition():
     assert set(PIPELINE_PRESETS) == {"tiny", "quick", "paper"}
     from dreamfill.logs.worksite import explore_sets

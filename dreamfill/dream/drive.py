@@ -15,13 +15,16 @@ import torch
 from dreamfill.controller import select_rows
 from dreamfill.cycle import reward
 from dreamfill.dream.core import K_MAX
-from dreamfill.signals import ACT_HIGH, ACT_LOW, ACTION_REPEAT, DT
+from dreamfill.signals import ACT_HIGH, ACT_LOW, ACTION_REPEAT, DT, OBS_HIGH, OBS_LOW
 from dreamfill.table1 import TABLE1
 
 
 def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int,
                  members: np.ndarray | None = None) -> dict:  # fmt: skip
-    """One controller on the dreams primed on `fills`: mass [kg], time [s], filled, per dream.
+    """One controller on the dreams primed on `fills`: mass [kg], time [s], filled and
+    runaway (x̂ reached a limit of the sensors' range, `signals.OBS_LOW`/`OBS_HIGH`, before
+    the dream ended: a reading no recorded filling of the field's machines shows, the world
+    model past what it knows), per dream.
 
     `members`: the ensemble member each dream follows (default: member 0)."""
     n = len(fills)
@@ -48,8 +51,10 @@ def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int,
     # A dream's figures are taken when it ends: the others go on stepping (and so would it).
     mass = np.zeros(n)
     steps = np.zeros(n, dtype=np.int64)
+    runaway = np.zeros(n, dtype=bool)
     for _ in range(K_MAX):
         obs = norm.decode_obs(dream.x).cpu().numpy().astype(np.float32)
+        runaway |= ~done & ((obs <= OBS_LOW) | (obs >= OBS_HIGH)).any(axis=1)
         carry, action = controller.act(carry, obs)
         action = np.asarray(action.detach().cpu() if hasattr(action, "detach") else action)
         change = (k >= n_entry) & ((k - n_entry) % hold == 0)
@@ -69,7 +74,8 @@ def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int,
         k += 1
         if done.all():
             break
-    return {"mass": mass, "time": steps.astype(np.float64) * DT, "filled": filled}
+    return {"mass": mass, "time": steps.astype(np.float64) * DT, "filled": filled,
+            "runaway": runaway}  # fmt: skip
 
 
 def discounted_return(run: dict, w1: float = TABLE1.w1, gamma: float = TABLE1.gamma) -> np.ndarray:

@@ -69,6 +69,7 @@ def summarize(run: dict, w1: float = TABLE1.w1) -> dict:
         "time_mean": float(run["time"].mean()),
         "time_std": float(run["time"].std()),
         "reward_mean": float(r.mean()),
+        "runaways": int(run["runaway"].sum()),
     }
 
 

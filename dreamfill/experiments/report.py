@@ -239,15 +239,17 @@ def write_report(results: dict, path: Path) -> None:
                       f"on recorded fillings of this material from `{priming(results, m)}`), "
                       "beside the field:", "",
                       "| controller | dream mass [kg] | field mass [kg] | dream time [s] | "
-                      "field time [s] | dream filled | field filled |",
-                      "|---|---|---|---|---|---|---|"]  # fmt: skip
+                      "field time [s] | dream filled | field filled | dreams past the "
+                      "sensors' range |",
+                      "|---|---|---|---|---|---|---|---|"]  # fmt: skip
             for name, d in dream.items():
                 f = table.get(name, {})
                 lines.append(
                     f"| {name} | {d['mass_mean']:.0f} | {_f(f.get('mass_mean'))} | "
                     f"{d['time_mean']:.2f} | {_f(f.get('time_mean'), '{:.2f}')} | "
                     f"{d['successes']}/{d['dreams']} | "
-                    f"{f.get('successes', '—')}/{f.get('trials', '—')} |")
+                    f"{f.get('successes', '—')}/{f.get('trials', '—')} | "
+                    f"{d.get('runaways', '—')} |")
             lines += ["", "Rank agreement of the dream with the field across controllers "
                       f"(Spearman): mass {_f(rank.get('mass_spearman'), '{:.2f}')}, time "
                       f"{_f(rank.get('time_spearman'), '{:.2f}')}, reward "

@@ -10,7 +10,10 @@ at h = T and h = dream is the dream's own rollout:
   multiply of [h, x̂, a_n, t/T_s] with the LSTM's own weights [W_hh | W_ih] (laid side by side,
   gate rows in (f, i, o, g) order; the model's own layout is untouched), PyTorch's LSTM
   equations, the MDN head `WorldModel.mixture`, a draw by `sample_mixture` at κ, and
-  `ObsCoding.next_obs` (absolute or residual);
+  `ObsCoding.next_obs` (absolute or residual), held to the sensors' range (`signals.OBS_LOW`
+  … `OBS_HIGH`), as a sensor saturates and the field clips what it reports: the dream shows
+  what a machine's sensors can read, and a sample from a mixture's tail cannot carry the LSTM
+  beyond anything it was trained on;
 - the random numbers from `draw_noise` (uniforms, then normals, from one generator).
 
 `precision="bfloat16"` runs the multiply in bf16 with split hi/lo weights (`GateLinear`).
@@ -27,6 +30,7 @@ from torch.nn.utils.rnn import pack_padded_sequence
 
 from dreamfill.dataset import Normalizer
 from dreamfill.errors import ConfigError
+from dreamfill.signals import OBS_HIGH, OBS_LOW
 from dreamfill.worldmodel.model import (
     MASS_INDEX,
     N_INPUTS,
@@ -187,6 +191,10 @@ class Rollout:
             self.gates = GateLinear(weight, bias, PRECISIONS[precision])
         self._cell = cell or lstm_gates
         self._coding = normalizer.obs_coding(model.config.residual, self.device)
+        self._range = tuple(
+            normalizer.encode_obs(torch.as_tensor(bound, device=self.device)).float()
+            for bound in (OBS_LOW, OBS_HIGH)
+        )
 
     # --- priming ---------------------------------------------------------------------------
 
@@ -212,7 +220,7 @@ class Rollout:
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The first free x̂ [F, 6] and m̂ [F] from `prime`'s last sample and prediction."""
         y = sample_mixture(mix, self.kappa, u, eps)
-        return self._coding.next_obs(x_last, y[:, :MASS_INDEX]), y[:, MASS_INDEX]
+        return self._next_obs(x_last, y), y[:, MASS_INDEX]
 
     # --- one model step -------------------------------------------------------------------
 
@@ -240,7 +248,13 @@ class Rollout:
         """The next x̂ [N, 6], m̂ [N] (drawn at κ) and the mixture, from the new h and x̂."""
         mix = self.model.mixture(h)
         y = sample_mixture(mix, self.kappa, u, eps)
-        return self._coding.next_obs(x, y[:, :MASS_INDEX]), y[:, MASS_INDEX], mix
+        return self._next_obs(x, y), y[:, MASS_INDEX], mix
+
+    def _next_obs(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """x̂_{t+1} [N, 6] from x̂_t and a draw y [N, 7], within the sensors' range (NaN and
+        inf pass through: a model that produces them is broken, and the dream says so)."""
+        x_next = self._coding.next_obs(x, y[:, :MASS_INDEX])
+        return torch.where(x_next.isfinite(), x_next.clamp(*self._range), x_next)
 
     def noise(
         self, steps: int, n: int, generator: torch.Generator | None
