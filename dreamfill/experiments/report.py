@@ -239,8 +239,8 @@ def write_report(results: dict, path: Path) -> None:
                       f"on recorded fillings of this material from `{priming(results, m)}`), "
                       "beside the field:", "",
                       "| controller | dream mass [kg] | field mass [kg] | dream time [s] | "
-                      "field time [s] | dream filled | field filled | dreams past the "
-                      "sensors' range |",
+                      "field time [s] | dream filled | field filled | dreams at a sensor's "
+                      "limit |",
                       "|---|---|---|---|---|---|---|---|"]  # fmt: skip
             for name, d in dream.items():
                 f = table.get(name, {})
