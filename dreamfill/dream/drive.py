@@ -23,8 +23,8 @@ def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int,
                  members: np.ndarray | None = None) -> dict:  # fmt: skip
     """One controller on the dreams primed on `fills`: mass [kg], time [s], filled and
     runaway (x̂ reached a limit of the sensors' range, `signals.OBS_LOW`/`OBS_HIGH`, before
-    the dream ended: a reading no recorded filling of the field's machines shows, the world
-    model past what it knows), per dream.
+    the dream ended: at best a saturated sensor, more often the world model past what it
+    knows; the dream holds x̂ there, `worldmodel.rollout`), per dream.
 
     `members`: the ensemble member each dream follows (default: member 0)."""
     n = len(fills)
