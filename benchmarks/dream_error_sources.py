@@ -52,7 +52,7 @@ from dreamfill.signals import (
 )
 from dreamfill.table1 import KAPPA
 from dreamfill.worldmodel.checkpoint import load_checkpoint, world_members
-from dreamfill.worldmodel.evaluate import evaluate, free_from, scorable
+from dreamfill.worldmodel.evaluate import evaluate, free_from, horizon_rollout, scorable
 from dreamfill.worldmodel.rollout import Rollout
 from dreamfill.worldmodel.train import TrainConfig, combine_fills, train
 
@@ -82,40 +82,19 @@ def decimate(fills: pl.DataFrame, hold: int = ACTION_REPEAT) -> pl.DataFrame:
     return out.select(fills.columns)
 
 
-@torch.no_grad()
 def free_run(
     roll: Rollout, seqs: Sequences, primed: np.ndarray, generator: torch.Generator | None = None
 ) -> list[np.ndarray]:
     """Each filling primed on its first `primed[i]` true samples, then on its own under the
-    recorded commands, drawn at the rollout's κ (`generator` seeds the draws at κ > 0):
-    predictions [n_i, 6] in signal units, NaN where primed."""
+    recorded commands, drawn at the rollout's κ (`generator` seeds the draws at κ > 0): the
+    h = dream rollout of `eval-wm` (`horizon_rollout`) with another priming span. Returns
+    predictions [n_i, 6] in signal units; row s is the model's x̂_s (rows up to primed[i]
+    are not free-running and are not scored)."""
     batch = seqs.batch(np.arange(len(seqs)))
-    hidden, n = roll.hidden_size, len(seqs)
-
-    def draws():
-        noise = roll.noise(1, n, generator)
-        return (None, None) if noise is None else (noise[0][0], noise[1][0])
-
-    h, c, x_last, mix = roll.prime(batch.inputs[:, : int(primed.max())], primed)
-    x, _ = roll.first(x_last, mix, *draws())  # x̂ at sample primed[i]
-    p = torch.as_tensor(primed)
-    length = batch.inputs.shape[1]
-    out = torch.full((n, length + 1, len(OBSERVATIONS)), math.nan)
-    out[torch.arange(n), p] = x
-    buf = roll.buffer(n)
-    buf[:, :hidden] = h
-    for t in range(int(primed.min()), length):
-        active = (t >= p)[:, None]
-        h_old, c_old = buf[:, :hidden].clone(), c
-        buf[:, hidden:] = batch.inputs[:, t]
-        buf[:, hidden : hidden + len(OBSERVATIONS)] = x
-        c = torch.where(active, roll.lstm_step(buf, c), c_old)
-        x_next, _, _ = roll.predict(buf[:, :hidden], x, *draws())
-        buf[:, :hidden] = torch.where(active, buf[:, :hidden], h_old)
-        x = torch.where(active, x_next, x)
-        out[:, t + 1] = torch.where(active, x_next, out[:, t + 1])
+    out, _ = horizon_rollout(roll, batch, seqs.lengths, ("dream",), generator, primed)
     obs = seqs.normalizer.decode_obs(out).numpy()
-    return [obs[i, : int(seqs.lengths[i])] for i in range(n)]
+    return [np.concatenate([truth(seqs, i)[:1], obs[i, : int(n) - 1]])
+            for i, n in enumerate(seqs.lengths)]  # fmt: skip
 
 
 def second_half(seqs: Sequences, pred: list[np.ndarray]) -> tuple[np.ndarray, float]:
@@ -248,7 +227,10 @@ def main() -> None:
     models = args.run / "models" / "world_model"
     if not models.is_dir():
         p.error(f"{models}: no world model (expected a pipeline output directory)")
-    sets = {"validation": pl.read_parquet(args.run / "data" / "validation.parquet")}
+    validation = args.run / "data" / "validation.parquet"
+    if not validation.is_file():
+        p.error(f"{validation}: no validation set (expected a pipeline output directory)")
+    sets = {"validation": pl.read_parquet(validation)}
     for path in args.data:
         if not path.is_file():
             p.error(f"--data {path}: no such fills file")

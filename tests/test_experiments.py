@@ -207,11 +207,10 @@ def test_missing_model_directory_and_world_model_are_user_errors(tmp_path):
         dream_test(DreamTestConfig(), tmp_path, [], tmp_path / "o")
 
 
-def test_dream_test_takes_each_dream_where_it_ends(tiny):
-    """A dream's mass and time are those of the step it ended at, not of the batch's last: in
-    a batch each dream reports what it reports alone (κ = 0, a deterministic controller)."""
+def _baseline_in_tiny_dreams(tiny):
+    """The tiny run's baseline, a κ = 0 dreamer primed on its validation set's gravel-0-64
+    fillings, its priming set and up to four fillings to dream on."""
     from dreamfill.dream.core import Dreamer, load_world
-    from dreamfill.dream.drive import run_in_dream
     from dreamfill.dream.priming import build_priming_set
     from dreamfill.experiments.fieldtest import load_controllers
 
@@ -220,7 +219,15 @@ def test_dream_test_takes_each_dream_where_it_ends(tiny):
     worlds, norm, name = load_world(out / "models" / "world_model", device="cpu")
     priming = build_priming_set(out / "data" / "validation.parquet", norm, material="gravel-0-64")
     dreamer = Dreamer(worlds, norm, priming, 0.0, name)
-    fills = np.arange(min(len(priming), 4))
+    return ctrl, dreamer, priming, np.arange(min(len(priming), 4))
+
+
+def test_dream_test_takes_each_dream_where_it_ends(tiny):
+    """A dream's mass and time are those of the step it ended at, not of the batch's last: in
+    a batch each dream reports what it reports alone (κ = 0, a deterministic controller)."""
+    from dreamfill.dream.drive import run_in_dream
+
+    ctrl, dreamer, priming, fills = _baseline_in_tiny_dreams(tiny)
     together = run_in_dream(ctrl, dreamer, fills, 0)
     alone = [run_in_dream(ctrl, dreamer, fills[i : i + 1], 0) for i in range(len(fills))]
     after_priming = together["time"] - priming.lengths[fills] * 0.015
@@ -234,16 +241,8 @@ def test_dream_runs_flag_dreams_at_the_sensors_limits(tiny, monkeypatch):
     ends: with the limits it checks moved far outside the range the dream is held to, none
     does; shrunk to nothing, every one does."""
     import dreamfill.dream.drive as drive
-    from dreamfill.dream.core import Dreamer, load_world
-    from dreamfill.dream.priming import build_priming_set
-    from dreamfill.experiments.fieldtest import load_controllers
 
-    out, _ = tiny
-    ctrl = load_controllers(("baseline",), out / "models", "op-a", 0)["baseline"]
-    worlds, norm, name = load_world(out / "models" / "world_model", device="cpu")
-    priming = build_priming_set(out / "data" / "validation.parquet", norm, material="gravel-0-64")
-    dreamer = Dreamer(worlds, norm, priming, 0.0, name)
-    fills = np.arange(min(len(priming), 4))
+    ctrl, dreamer, _, fills = _baseline_in_tiny_dreams(tiny)
     low, high = drive.OBS_LOW, drive.OBS_HIGH
     monkeypatch.setattr(drive, "OBS_LOW", low - 1e6)
     monkeypatch.setattr(drive, "OBS_HIGH", high + 1e6)

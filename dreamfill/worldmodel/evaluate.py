@@ -82,14 +82,16 @@ def horizon_rollout(
     lengths: np.ndarray,
     horizons: tuple[str, ...],
     generator: torch.Generator | None = None,
+    primed_free: np.ndarray | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Every horizon of a batch of fillings as one batch of the dream's model steps.
 
     Returns (out [H·B, L, 6], mass [H·B]) in normalised units, horizon-major: out[:, t] is
     the prediction of x_{t+1}, mass the m̂ of each filling's last step. Teacher-forced
     horizons (1, 10) start from the zero state; the free-running ones (T, dream) are primed
-    by `Rollout.prime` on their first `primed_samples` true samples, exactly as a dream is,
-    and then fed their own predictions and the recorded commands.
+    by `Rollout.prime` on their first `primed_samples` true samples (or `primed_free` [B],
+    ≥ 1 each, to prime on other spans), exactly as a dream is, and then fed their own
+    predictions and the recorded commands.
     """
     b, length = batch.inputs.shape[:2]
     nh, hidden, dev = len(horizons), roll.hidden_size, roll.device
@@ -97,8 +99,14 @@ def horizon_rollout(
     inputs = batch.inputs.repeat(nh, 1, 1)  # [H·B, L, 10], horizon-major
     true_x = inputs[..., :MASS_INDEX]
     primed = torch.tensor(
-        [primed_samples(h, int(n_s)) for h in horizons for n_s in lengths], device=dev
-    )
+        [
+            int(primed_free[i]) if primed_free is not None and h in ("T", "dream")
+            else primed_samples(h, int(n_s))
+            for h in horizons
+            for i, n_s in enumerate(lengths)
+        ],
+        device=dev,
+    )  # fmt: skip
     # The dream's priming of the free-running rows: state, x̂ and m̂ after their true part.
     h0 = torch.zeros(n, hidden, device=dev)
     c0, x0, m0 = h0.clone(), torch.zeros(n, MASS_INDEX, device=dev), torch.zeros(n, device=dev)
