@@ -2,7 +2,7 @@
 
     python benchmarks/recipe_draws.py --run runs/demo --seeds 1 2 --choose fittest validated \
         --out runs/draws [--preset quick] [--json out.json] [--train dream_mass=1.0 ...] \
-        [--agent 'reward_mass="mean"' ...] [--explore 200] [--members 5]
+        [--agent 'reward_mass="mean"' ...] [--explore 200] [--program 0.5] [--members 5]
 
 What one `make demo` measures is one draw: the world model's and PPO's seeds decide which
 member's dream PPO trains in and what it learns to exploit there. For each seed S and rule R
@@ -73,6 +73,9 @@ def main() -> None:
     p.add_argument("--explore", type=int, default=None, metavar="N",
                    help="fillings per exploring set (logs.worksite.explore_sets; default: the "
                         "preset's). The explore stage then reruns in each draw")
+    p.add_argument("--program", type=float, default=None, metavar="P",
+                   help="share of each exploring set's fillings handed to a command program "
+                        "(FillsConfig.program; default: the preset's)")
     args = p.parse_args()
     base = pipeline_preset(args.preset)
     try:
@@ -80,8 +83,12 @@ def main() -> None:
     except (tomllib.TOMLDecodeError, TypeError) as err:
         p.error(f"--agent {args.agent}: expected AgentConfig fields as KEY=VALUE with TOML "
                 f"values (reward_mass=\"mean\", episodes=3000): {err}")
-    if args.explore is not None:
-        base = replace(base, explore=explore_sets(args.explore))
+    if args.explore is not None or args.program is not None:
+        if args.explore is None and not base.explore:
+            p.error(f"--program: preset {args.preset!r} has no exploring sets; give --explore N")
+        n = args.explore if args.explore is not None else base.explore[0].n
+        program = args.program if args.program is not None else base.explore[0].program
+        base = replace(base, explore=explore_sets(n, program=program))
     if args.members is not None:
         base = replace(base, world_model_members=args.members)
     try:

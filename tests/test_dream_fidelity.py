@@ -17,6 +17,7 @@ from dreamfill.dream.fidelity import (
     compare,
     counterfactual,
     make_programs,
+    mass_on_trajectories,
     spearman,
 )
 from dreamfill.signals import ACT_HIGH, ACT_LOW
@@ -105,3 +106,35 @@ def test_a_tiny_counterfactual_run_replays_the_operator_exactly():
     again = m["floors"]["field_again"]
     assert again["replay_max_gap"] > 0 and np.isfinite(again["mass"]["mae"])
     assert np.isfinite(m["floors"]["dream_kappa_0"]["mass"]["mae"])
+    read = m["floors"]["mass_on_field_trajectories"]
+    assert read["programs"] == 4 and np.isfinite(read["mae"])
+    assert "loading" not in raw["field"]  # the figure's data stays small
+
+
+def test_the_mass_read_on_a_trajectory_is_eval_wms_h1_mass():
+    """mass_on_trajectories reads m̂ after the model has read a whole recorded loading, as
+    eval-wm's h = 1 mass at a filling's last step (the same model, the same inputs)."""
+    import polars as pl
+
+    from dreamfill.dataset import Sequences
+    from dreamfill.signals import ACTIONS, DT, OBSERVATIONS
+    from dreamfill.worldmodel.evaluate import rollouts
+
+    rng = np.random.default_rng(1)
+    runs = [(rng.normal(size=(n, 6)).astype(np.float32) * 10 + 50,
+             rng.uniform(-1, 1, (n, 3)).astype(np.float32)) for n in (30, 45, 1)]  # fmt: skip
+    frames = []
+    for i, (obs, act) in enumerate(runs[:2]):
+        cols = {k: obs[:, j] for j, k in enumerate(OBSERVATIONS)}
+        cols |= {k: act[:, j] for j, k in enumerate(ACTIONS)}
+        n = len(obs)
+        frames.append(pl.DataFrame({"fill_id": [i] * n, "t": np.arange(n) * DT,
+                                    "mass": [7000.0 + 500 * i] * n} | cols))  # fmt: skip
+    table = pl.concat(frames)
+    norm = Normalizer.fit(table)
+    torch.manual_seed(2)
+    model = WorldModel(ModelConfig(hidden_size=8, n_mixtures=2)).eval()
+    h1 = rollouts(model, Sequences(table, norm), progress=False)["mass"]["1"]
+    read = mass_on_trajectories([model, model], norm, runs, (3, 1))
+    np.testing.assert_allclose(read[:2, 0], h1, rtol=1e-5)
+    assert np.isnan(read[2, 0])  # one sample: nothing to read

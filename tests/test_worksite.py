@@ -129,16 +129,19 @@ def test_simulate_fills_cut_at_phase_boundaries(tmp_path):
         simulate_fills(config, tmp_path / "val.parquet", progress=False)
 
 
+def _fills(tmp_path, base: dict, **changes) -> pl.DataFrame:
+    """A fills set of the config `base` with `changes`, in a file of its own."""
+    name = "-".join(f"{k}{v}" for k, v in changes.items()) or "plain"
+    return simulate_fills(FillsConfig(**base, **changes), tmp_path / f"{name}.parquet",
+                          progress=False)  # fmt: skip
+
+
 def test_exploring_operators_vary_their_fillings(tmp_path):
     """explore = 1: every filling's digging parameters drawn anew — quick light fillings
     beside the operator's slow heavy ones; explore = 0 leaves the operator as catalogued."""
     base = dict(machine="L576", operator="op-b", material="gravel-16-32", n=8, faces=4, seed=3)
-    plain = simulate_fills(FillsConfig(**base), tmp_path / "plain.parquet", progress=False)
-    again = simulate_fills(FillsConfig(**base, explore=0.0), tmp_path / "again.parquet",
-                           progress=False)  # fmt: skip
-    assert plain.equals(again)
-    wild = simulate_fills(FillsConfig(**base, explore=1.0), tmp_path / "wild.parquet",
-                          progress=False)  # fmt: skip
+    plain, wild = _fills(tmp_path, base), _fills(tmp_path, base, explore=1.0)
+    assert plain.equals(_fills(tmp_path, base, explore=0.0))
 
     def per(f):
         return f.group_by("fill_id").agg(pl.col("duration").first(), pl.col("mass").first())
@@ -155,14 +158,10 @@ def test_dithered_operators_excite_each_command_on_its_own(tmp_path):
     uniform random one held for the whole step (system-identification excitation), so the
     commands decorrelate; the same seed gives the same fillings; 0 changes nothing."""
     base = dict(machine="L576", operator="op-a", material="gravel-16-32", n=8, faces=4, seed=5)
-    plain = simulate_fills(FillsConfig(**base), tmp_path / "plain.parquet", progress=False)
-    zero = simulate_fills(FillsConfig(**base, dither=0.0), tmp_path / "zero.parquet",
-                          progress=False)  # fmt: skip
-    assert plain.equals(zero)
-    dith = simulate_fills(FillsConfig(**base, dither=0.5), tmp_path / "d.parquet", progress=False)
-    again = simulate_fills(FillsConfig(**base, dither=0.5), tmp_path / "d2.parquet",
-                           progress=False)  # fmt: skip
-    assert dith.equals(again)
+    plain, dith = _fills(tmp_path, base), _fills(tmp_path, base, dither=0.5)
+    assert plain.equals(_fills(tmp_path, base, dither=0.0))
+    (tmp_path / "again").mkdir()
+    assert dith.equals(_fills(tmp_path / "again", base, dither=0.5))
 
     def steps(f):  # each filling's commands in whole 225 ms steps from penetration
         out = []
@@ -181,3 +180,50 @@ def test_dithered_operators_excite_each_command_on_its_own(tmp_path):
     with pytest.raises(Exception, match="dither"):
         simulate_fills(FillsConfig(**{**base, "operator": "random"}, dither=0.2),
                        tmp_path / "r.parquet", progress=False)  # fmt: skip
+
+
+def test_operators_hand_over_to_a_program_of_held_random_commands(tmp_path):
+    """handover = s: the operator's own commands until s seconds of loading, then random
+    commands, each held for whole 225 ms agent steps (PROGRAM_HOLD, log-uniform); the
+    operator's other draws are untouched, the same seed repeats; program = 0 changes nothing
+    in a fills set, and a program needs a scripted operator to hand over from."""
+    from dreamfill.field.operators import PROGRAM_HOLD, make_controller
+    from dreamfill.logs.worksite import PROGRAM_HANDOVER
+    from dreamfill.signals import ACT_HIGH, ACT_LOW, ACTION_REPEAT, DT
+
+    rng = np.random.default_rng(0)
+    obs = rng.uniform([0, 0, 0, 100, 0, 0], [30, 20, 300, 800, 1.5, 60], (600, 6))
+
+    def drive(**kw):
+        ctrl = make_controller("op-b", seed=4, **kw)
+        return np.array([ctrl.act(o, view=0.3) for o in obs])
+
+    plain, handed, again = drive(), drive(handover=0.6), drive(handover=0.6)
+    k0 = round(0.6 / DT)
+    np.testing.assert_array_equal(plain[:k0], handed[:k0])
+    np.testing.assert_array_equal(handed, again)
+    program = handed[k0:]
+    assert not np.allclose(program[0], plain[k0])
+    assert (program >= ACT_LOW).all() and (program <= ACT_HIGH).all()
+    changes = np.flatnonzero(np.any(program[1:] != program[:-1], axis=1)) + 1
+    assert len(changes) >= 2
+    assert (changes % ACTION_REPEAT == 0).all()  # a new command only at an agent step
+    assert (np.diff(np.r_[0, changes]) <= PROGRAM_HOLD[1] * ACTION_REPEAT).all()
+
+    base = dict(machine="L576", operator="op-a", material="gravel-16-32", n=2, faces=2, seed=5,
+                explore=1.0)  # fmt: skip  (one round: the same pile states for every set)
+    plain_set, handed_set = _fills(tmp_path, base), _fills(tmp_path, base, program=1.0)
+    assert plain_set.equals(_fills(tmp_path, base, program=0.0))
+    cols = ["u_tilt", "u_lift", "u_throttle"]
+    for i in range(2):
+        a = handed_set.filter(pl.col("fill_id") == i).select(cols).to_numpy()
+        b = plain_set.filter(pl.col("fill_id") == i).select(cols).to_numpy()
+        n = min(len(a), len(b))
+        k = np.flatnonzero(np.any(a[:n] != b[:n], axis=1))[0]  # the handover
+        assert PROGRAM_HANDOVER[0] / DT - 1 <= k <= PROGRAM_HANDOVER[1] / DT + 1
+        a = a[:-1]  # the last sample is the exit's: the cycle's own command
+        changes = np.flatnonzero(np.any(a[k + 1 :] != a[k:-1], axis=1)) + 1
+        assert (changes % ACTION_REPEAT == 0).all()
+    for bad in (dict(program=1.5), dict(operator="random", program=0.5)):
+        with pytest.raises(Exception, match="program"):
+            _fills(tmp_path, {**base, **bad})

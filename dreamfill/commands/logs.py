@@ -235,13 +235,19 @@ def register(app: typer.Typer) -> None:
             float,
             typer.Option(help="probability per 225 ms and command of a random command instead"),
         ] = 0.0,
+        program: Annotated[
+            float,
+            typer.Option(help="share of fillings the operator hands to a random command program "
+                         "after 0.2-3 s of loading"),
+        ] = 0.0,
     ) -> None:
         """Fillings of one operator on one pile type, cut at the cycles' own phase boundaries
         (validation set §5.1, imitation set §5.3)."""
         from dreamfill.logs.worksite import FillsConfig, simulate_fills
 
         config = FillsConfig(machine=machine, operator=operator, material=material, n=n,
-                             seed=seed, site=site, explore=explore, dither=dither)  # fmt: skip
+                             seed=seed, site=site, explore=explore, dither=dither,
+                             program=program)  # fmt: skip
         check_out_file(out)
         with _no_empty_dirs_on_failure(out.parent):
             fills = simulate_fills(config, out)

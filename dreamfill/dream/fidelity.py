@@ -51,7 +51,8 @@ from dreamfill.signals import (
     W1,
     prime_length,
 )
-from dreamfill.worldmodel.model import WorldModel
+from dreamfill.worldmodel.model import MASS_INDEX, N_INPUTS, WorldModel, sample_mixture
+from dreamfill.worldmodel.rollout import Rollout
 
 from .core import Dreamer
 from .priming import PrimingSet
@@ -235,6 +236,7 @@ def run_field(machine, piles, seeds, records, programs, progress: bool = True):
     mass, time = np.zeros((n_p, n_s)), np.zeros((n_p, n_s))
     response = np.zeros((n_p, n_s, len(RESPONSE_SIGNALS)))
     cols = [OBSERVATIONS.index(s) for s in RESPONSE_SIGNALS]
+    loading = []  # (observations, commands) of each run's loading samples, [P · S]
     replay_gap = 0.0
     for p in range(n_p):
         for j, rec0 in enumerate(records):
@@ -251,9 +253,40 @@ def run_field(machine, piles, seeds, records, programs, progress: bool = True):
             mass[p, j] = rec.mass_weighed
             time[p, j] = rec.loading_time
             obs = rec.obs[load]
+            loading.append((obs, rec.act[load]))
             end = min(prime + RESPONSE_STEPS, len(obs) - 1)
             response[p, j] = obs[end, cols] - obs[min(prime, len(obs) - 1), cols]
-    return {"filled": filled, "mass": mass, "time": time, "response": response}, replay_gap
+    out = {"filled": filled, "mass": mass, "time": time, "response": response, "loading": loading}
+    return out, replay_gap
+
+
+@torch.no_grad()
+def mass_on_trajectories(
+    models: list[WorldModel], normalizer: Normalizer, loading: list, shape: tuple[int, int]
+) -> np.ndarray:
+    """The final mass [kg] the world model (the members' mean) reads at the end of each of the
+    field's own loading trajectories ((observations, commands) pairs; `run_field`'s), κ = 0,
+    where eval-wm's h = 1 scores it: the mass head given the true signals, apart from the
+    dream's free-running error. NaN where a run has under 2 loading samples."""
+    device = models[0].head.weight.device
+    n = len(loading)
+    lengths = np.array([len(o) for o, _ in loading])
+    ok = np.flatnonzero(lengths >= 2)
+    mass = np.full(n, np.nan)
+    if len(ok):
+        inputs = torch.zeros(len(ok), int(lengths[ok].max()), N_INPUTS)
+        for r, i in enumerate(ok):
+            obs, act = (torch.from_numpy(np.asarray(a, dtype=np.float32)) for a in loading[i])
+            t = torch.arange(len(obs), dtype=torch.float32) * DT
+            inputs[r, : len(obs)] = normalizer.inputs(obs, act, t)
+        inputs = inputs.to(device)
+        reads = []
+        for model in models:
+            # the last step that predicts a sample (x_n from x_{n-1}) reads the mass
+            _, _, _, mix = Rollout(model, normalizer, 0.0).prime(inputs, lengths[ok] - 1)
+            reads.append(sample_mixture(mix, 0.0, None, None)[:, MASS_INDEX])
+        mass[ok] = normalizer.decode_mass(torch.stack(reads).mean(0)).cpu().numpy()
+    return mass.reshape(shape)
 
 
 @torch.no_grad()
@@ -355,25 +388,32 @@ def _ranks(x: np.ndarray) -> np.ndarray:
     return ranks
 
 
+def ranking(field: np.ndarray, dream: np.ndarray, families: list[str], unit: str) -> dict:
+    """How one figure of the dream ([P, S], averaged over the states) ranks the programs as
+    the field does: Spearman overall and within each family, MAE, means and spreads."""
+    fam = np.array(families)
+    f, d = field.mean(1), dream.mean(1)
+    return {
+        "spearman": spearman(d, f),
+        "mae": float(np.abs(d - f).mean()),
+        "unit": unit,
+        "field_mean": float(f.mean()),
+        "dream_mean": float(d.mean()),
+        # spread across programs: a dream that answers every program alike has ~0
+        "field_std": float(f.std()),
+        "dream_std": float(d.std()),
+        "per_family_spearman": {
+            name: spearman(d[fam == name], f[fam == name]) for name in FAMILIES
+        },
+    }
+
+
 def compare(field: dict, dream: dict, families: list[str]) -> dict:
     """The fidelity metrics of field and dream results ([P, S] arrays)."""
-    fam = np.array(families)
-    out: dict = {}
-    for key, unit in (("mass", "kg"), ("time", "s")):
-        f, d = field[key].mean(1), dream[key].mean(1)
-        out[key] = {
-            "spearman": spearman(d, f),
-            "mae": float(np.abs(d - f).mean()),
-            "unit": unit,
-            "field_mean": float(f.mean()),
-            "dream_mean": float(d.mean()),
-            # spread across programs: a dream that answers every program alike has ~0
-            "field_std": float(f.std()),
-            "dream_std": float(d.std()),
-            "per_family_spearman": {
-                name: spearman(d[fam == name], f[fam == name]) for name in FAMILIES
-            },
-        }
+    out: dict = {
+        key: ranking(field[key], dream[key], families, unit)
+        for key, unit in (("mass", "kg"), ("time", "s"))
+    }
     dream_filled = dream["filled"] >= 0.5
     field_filled = field["filled"]
     out["filled"] = {
@@ -436,9 +476,14 @@ def counterfactual(
         fresh = seed_sequences(config.seed + 0xF1E1D, config.n_states)
         again, gap = run_field(machine, piles, fresh, records, programs, progress=False)
         cold = run_dream(models, normalizer, priming, programs, 0.0, 1, config.seed)
+        read = mass_on_trajectories(models, normalizer, field["loading"], field["mass"].shape)
+        whole = ~np.isnan(read).any(1)  # programs every run of which has a trajectory
+        kept = [f for f, w in zip(families, whole, strict=True) if w]
         metrics["floors"] = {
             "field_again": compare(field, again, families) | {"replay_max_gap": gap},
             "dream_kappa_0": compare(field, cold, families),
+            "mass_on_field_trajectories": ranking(field["mass"][whole], read[whole], kept, "kg")
+            | {"programs": int(whole.sum())},
         }
     metrics["response"] = {
         name: {
@@ -459,7 +504,8 @@ def counterfactual(
         for r in records
     ]
     metrics["config"] = dataclasses.asdict(config)
-    raw = {"field": field, "dream": dream, "families": families}
+    raw = {"field": {k: v for k, v in field.items() if k != "loading"}, "dream": dream,
+           "families": families}  # fmt: skip
     return metrics, raw
 
 
@@ -502,6 +548,13 @@ def format_counterfactual(m: dict) -> str:
                 f"{v['time']['spearman']:.3f}, filled/stuck disagreement "
                 f"{v['filled']['disagreement']:.1%}"
             )
+    if "mass_on_field_trajectories" in m.get("floors", {}):
+        v = m["floors"]["mass_on_field_trajectories"]
+        fams = ", ".join(f"{k} {x:.2f}" for k, x in v["per_family_spearman"].items())
+        lines.append(
+            f"  the model's mass read on the field's own trajectories: Spearman "
+            f"{v['spearman']:.3f} ({fams}), MAE {v['mae']:.3g} kg"
+        )
     lines.append("  command response over 1 s (field / dream):")
     for name, sigs in m["response"].items():
         cells = ", ".join(f"{s} {v['field']:+.3g} / {v['dream']:+.3g}" for s, v in sigs.items())

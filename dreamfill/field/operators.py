@@ -35,6 +35,9 @@ from dreamfill.signals import ACT_HIGH, ACT_LOW, ACTION_REPEAT, DT, OBSERVATIONS
 STRATEGIES = ("lift-crowd", "pump", "early-tilt")
 MISTAKES = ("none", "too-deep", "too-slow", "late-curl")
 _NOISE_BLOCK = 128
+PROGRAM_HOLD = (1, 100)
+"""[shortest, longest] hold of one command of a handed-over program, in agent steps (drawn
+log-uniformly: a new command every 225 ms as often as one held for the rest of the filling)."""
 BURST = 0.4
 """Shortest curl burst [s]: a crowd pulse an operator gives to free a bogging bucket [est]."""
 LIFT_EXPECT = 6.0
@@ -105,6 +108,13 @@ class OperatorParams:
     identification, so that the commands in a recording vary independently of each other and
     of the pile, and a world model can tell what each one does (0: the operator as he drives;
     drawn from a stream of its own, so 0 leaves every other draw as it was)."""
+    handover: float = 0.0
+    """Seconds of loading after which the operator hands the machine to a command program
+    (0: never): random commands, each held for a random number of 225 ms agent steps
+    (`PROGRAM_HOLD`, log-uniform), the random-step excitation of system identification. It
+    shows a world model what open-loop commands cost, fillings that bog down, stall, come out
+    light or heavy, which an operator's closed loop seldom shows and a policy in the dream
+    tries at once. Drawn from a stream of its own (0 leaves every other draw as it was)."""
     site: str = "site-1"
     """Worksite the operator works at (for worksite logs)."""
 
@@ -224,7 +234,7 @@ class OperatorBatch:
         self.fill_target = arr["fill_target"] / bias
         for k in ("lift_gain", "v_ref", "tilt_base", "pump_period", "pump_amp", "early_tilt",
                   "finish_time", "noise", "dig_tilt_max", "lift_ramp", "burst_slow",
-                  "throttle_ease", "dither"):  # fmt: skip
+                  "throttle_ease", "dither", "handover"):  # fmt: skip
             setattr(self, k, arr[k].astype(np.float64))
         self._dither_rngs = (
             [np.random.default_rng(_substream(s, 0xD17)) for s in seeds]
@@ -232,6 +242,13 @@ class OperatorBatch:
         )  # fmt: skip
         self._dither_on = np.zeros((self.n, 3), dtype=bool)
         self._dither_u = np.zeros((self.n, 3))
+        self._program_rngs = (
+            [np.random.default_rng(_substream(s, 0xA9B)) for s in seeds]
+            if (self.handover > 0).any() else []
+        )  # fmt: skip
+        self._handover_k = np.rint(self.handover / DT).astype(int)
+        self._program_u = np.zeros((self.n, 3))
+        self._program_next = np.zeros(self.n, dtype=int)  # step of the program's next command
         self.delay_steps = np.rint(arr["delay"] / DT).astype(int)
         self._rngs = rngs
         self._hist = np.zeros((self.n, int(self.delay_steps.max()) + 1, len(OBSERVATIONS) + 1))
@@ -321,8 +338,22 @@ class OperatorBatch:
                 self._dither_on[i] = rng.random(3) < self.dither[i]
                 self._dither_u[i] = rng.uniform(ACT_LOW, ACT_HIGH)
             cmd = np.where(self._dither_on, self._dither_u, cmd)
+        if self._program_rngs:
+            cmd = self._program(cmd, active, k)
         self._k = np.where(active, k + 1, k)
         return np.clip(cmd, ACT_LOW, ACT_HIGH).astype(np.float32)
+
+    def _program(self, cmd: np.ndarray, active: np.ndarray, k: np.ndarray) -> np.ndarray:
+        """The handed-over program's commands in place of `cmd` from each handover on."""
+        programmed = active & (self.handover > 0) & (k >= self._handover_k)
+        lo, hi = np.log(PROGRAM_HOLD[0]), np.log(PROGRAM_HOLD[1] + 1)
+        due = programmed & (k >= np.maximum(self._program_next, self._handover_k))
+        for i in np.flatnonzero(due):
+            rng = self._program_rngs[i]
+            self._program_u[i] = rng.uniform(ACT_LOW, ACT_HIGH)
+            hold = min(int(np.exp(rng.uniform(lo, hi))), PROGRAM_HOLD[1])
+            self._program_next[i] = k[i] + hold * ACTION_REPEAT
+        return np.where(programmed[:, None], self._program_u, cmd)
 
     def _refill(self, active: np.ndarray) -> None:
         if self._block.shape[1] == 0:

@@ -428,6 +428,15 @@ class FillsConfig:
     """Probability per agent step and per command that the operator's command is replaced by a
     random one held for that step (`OperatorParams.dither`: commands that vary independently,
     so a world model learns what each does, not what usually goes with it; 0: off)."""
+    program: float = 0.0
+    """Share of fillings in which the operator hands the machine to a command program after a
+    random time of loading (`OperatorParams.handover`, drawn uniformly from PROGRAM_HANDOVER):
+    random commands held for random spans, what a policy tries in the dream (0: off)."""
+
+
+PROGRAM_HANDOVER = (0.2, 3.0)
+"""[earliest, latest] handover to a command program [s of loading] (`FillsConfig.program`):
+from just after penetration to about a third of a filling."""
 
 
 EXPLORE_RANGES: dict[str, tuple[float, float]] = {
@@ -466,12 +475,15 @@ EXPLORE_DITHER = 0.3
 Spearman 0.85 against 0.59 (README, "A dream an agent can trust")."""
 
 
-def explore_sets(n: int = 100, seed: int = 100) -> tuple[FillsConfig, ...]:
+def explore_sets(n: int = 100, seed: int = 100, program: float = 0.0) -> tuple[FillsConfig, ...]:
     """The exploring fills sets of EXPLORE_PLAN: n fillings each on the L576, every filling's
-    operator parameters drawn anew (`explore = 1`) and its commands dithered (EXPLORE_DITHER)."""
+    operator parameters drawn anew (`explore = 1`) and its commands dithered (EXPLORE_DITHER);
+    a share `program` of them handed to a command program (`FillsConfig.program`; tried on
+    the quick recipe and not taken: README, "Command programs in the data")."""
     return tuple(
         FillsConfig(machine="L576", operator=op, material=material, n=n, seed=seed,
-                    site="explore", explore=1.0, dither=EXPLORE_DITHER)  # fmt: skip
+                    site="explore", explore=1.0, dither=EXPLORE_DITHER,
+                    program=program)  # fmt: skip
         for material, op in EXPLORE_PLAN
     )
 
@@ -493,11 +505,15 @@ def simulate_fills(config: FillsConfig, out: str | Path, progress: bool = True) 
         raise ConfigError(f"--explore {config.explore}: expected a share in [0, 1]")
     if not 0.0 <= config.dither <= 1.0:
         raise ConfigError(f"--dither {config.dither}: expected a probability in [0, 1]")
-    if config.dither > 0 and config.operator not in OPERATORS:
-        raise ConfigError(
-            f"--dither {config.dither}: dithers a scripted operator's commands; "
-            f"{config.operator!r} has none to dither (expected one of {list(OPERATORS)})"
-        )
+    if not 0.0 <= config.program <= 1.0:
+        raise ConfigError(f"--program {config.program}: expected a share in [0, 1]")
+    for name, value, verb in (("--dither", config.dither, "dithers"),
+                              ("--program", config.program, "hands over from")):  # fmt: skip
+        if value > 0 and config.operator not in OPERATORS:
+            raise ConfigError(
+                f"{name} {value}: {verb} a scripted operator's commands; {config.operator!r} "
+                f"is not one (expected one of {list(OPERATORS)})"
+            )
     out = Path(out)
     if out.with_suffix(".json") == out:
         raise UserError(
@@ -514,6 +530,7 @@ def simulate_fills(config: FillsConfig, out: str | Path, progress: bool = True) 
     piles = make_piles([config.material] * faces_n, seed=ss.spawn(1)[0], names=names)
     rounds = -(-config.n // faces_n)
     explore_rng = np.random.default_rng([config.seed, 0xE7])  # apart from ss: explore=0 unchanged
+    program_rng = np.random.default_rng([config.seed, 0x9A])  # and program=0 leaves both
     frames, fid = [], 0
     for j in tqdm(range(rounds), desc="fills", unit="round", disable=not progress):
         cycle_ss = ss.spawn(1)[0]
@@ -523,6 +540,8 @@ def simulate_fills(config: FillsConfig, out: str | Path, progress: bool = True) 
             overrides = explore_overrides(explore_rng) if explores else {}
             if config.dither > 0:
                 overrides["dither"] = config.dither
+            if config.program > 0 and program_rng.random() < config.program:
+                overrides["handover"] = float(program_rng.uniform(*PROGRAM_HANDOVER))
             ctrls.append(make_controller(config.operator, seed=_int_seed(s), **overrides))
         recs, piles = simulate_cycles(MACHINES[config.machine], piles, ctrls, seed=cycle_ss)
         recs = recs[: config.n - j * faces_n]
