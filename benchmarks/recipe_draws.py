@@ -84,6 +84,8 @@ def main() -> None:
         p.error(f"--agent {args.agent}: expected AgentConfig fields as KEY=VALUE with TOML "
                 f"values (reward_mass=\"mean\", episodes=3000): {err}")
     if args.explore is not None or args.program is not None:
+        if args.program is not None and not 0.0 <= args.program <= 1.0:
+            p.error(f"--program {args.program}: expected a share in [0, 1]")
         if args.explore is None and not base.explore:
             p.error(f"--program: preset {args.preset!r} has no exploring sets; give --explore N")
         n = args.explore if args.explore is not None else base.explore[0].n

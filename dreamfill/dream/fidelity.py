@@ -187,6 +187,16 @@ def _loading(rec) -> slice:
     return slice(rec.penetration_index, rec.exit_index)
 
 
+def model_inputs(runs: list, normalizer: Normalizer) -> torch.Tensor:
+    """The world model's inputs [R, max length, 10] (zero-padded) of (observations, commands)
+    arrays in signal units, each from the first loading sample on."""
+    padded = torch.zeros(len(runs), max(len(o) for o, _ in runs), N_INPUTS)
+    for i, (obs, act) in enumerate(runs):
+        obs, act = (torch.from_numpy(np.asarray(a, dtype=np.float32)) for a in (obs, act))
+        padded[i, : len(obs)] = normalizer.inputs(obs, act, torch.arange(len(obs)) * DT)
+    return padded
+
+
 def priming_from_records(records, normalizer: Normalizer, device) -> PrimingSet:
     """The dream's priming set: the first 10 % of each operator filling's loading samples."""
     lengths, rows = [], []
@@ -199,16 +209,10 @@ def priming_from_records(records, normalizer: Normalizer, device) -> PrimingSet:
                 f"samples (outcome {rec.outcome}); use another seed"
             )
         p = prime_length(n)
-        obs = torch.from_numpy(rec.obs[load][:p])
-        act = torch.from_numpy(rec.act[load][:p])
-        t = torch.arange(p, dtype=torch.float32) * DT
-        rows.append(normalizer.inputs(obs, act, t))
+        rows.append((rec.obs[load][:p], rec.act[load][:p]))
         lengths.append(p)
-    padded = torch.zeros(len(rows), max(lengths), rows[0].shape[-1])
-    for i, r in enumerate(rows):
-        padded[i, : len(r)] = r
     return PrimingSet(
-        inputs=padded.to(device),
+        inputs=model_inputs(rows, normalizer).to(device),
         lengths=np.array(lengths, dtype=np.int64),
         fill_ids=np.arange(len(rows), dtype=np.int64),
         piles=tuple(rec.pile_id for rec in records),
@@ -274,12 +278,7 @@ def mass_on_trajectories(
     ok = np.flatnonzero(lengths >= 2)
     mass = np.full(n, np.nan)
     if len(ok):
-        inputs = torch.zeros(len(ok), int(lengths[ok].max()), N_INPUTS)
-        for r, i in enumerate(ok):
-            obs, act = (torch.from_numpy(np.asarray(a, dtype=np.float32)) for a in loading[i])
-            t = torch.arange(len(obs), dtype=torch.float32) * DT
-            inputs[r, : len(obs)] = normalizer.inputs(obs, act, t)
-        inputs = inputs.to(device)
+        inputs = model_inputs([loading[i] for i in ok], normalizer).to(device)
         reads = []
         for model in models:
             # the last step that predicts a sample (x_n from x_{n-1}) reads the mass

@@ -347,8 +347,7 @@ class OperatorBatch:
         """The handed-over program's commands in place of `cmd` from each handover on."""
         programmed = active & (self.handover > 0) & (k >= self._handover_k)
         lo, hi = np.log(PROGRAM_HOLD[0]), np.log(PROGRAM_HOLD[1] + 1)
-        due = programmed & (k >= np.maximum(self._program_next, self._handover_k))
-        for i in np.flatnonzero(due):
+        for i in np.flatnonzero(programmed & (k >= self._program_next)):
             rng = self._program_rngs[i]
             self._program_u[i] = rng.uniform(ACT_LOW, ACT_HIGH)
             hold = min(int(np.exp(rng.uniform(lo, hi))), PROGRAM_HOLD[1])
