@@ -14,16 +14,26 @@ copies of the field ("twins") from the same state with fresh random numbers:
   the end. The RMSE of the copies' mean against the recording is the floor of a deterministic
   free-running prediction (as eval-wm's κ = 0 rollouts), that of one copy is what a perfect
   stochastic dream would score. Scored while the recording and all copies are still loading.
+- another pile (`--piles M`): the recorded loading commands replayed from penetration on M
+  other fresh piles of the same material (their density, friction, cohesion, rocks and shape
+  drawn anew, as the catalogue draws any pile), by the same machine. A world model reads only
+  the first 10 % of a filling before it dreams, so it knows the pile only as far as those
+  samples tell: this is the h = dream error of a model with the field's own physics that has
+  to guess the pile. Scored from the dream's start, while both are loading: one of the M piles
+  at random, the one whose first 10 % comes closest to the recording (the pile inferred from
+  the priming, among M), and the mean trajectory of the `NEAREST` closest (a deterministic
+  prediction, as eval-wm's κ = 0).
 
 Both are printed in signal units and relative to the signals' spread (their std over the
 loading samples, as `eval-wm` computes it), beside a world model's errors when `--metrics`
 names an `eval-wm` metrics.json.
 
-    python benchmarks/field_predictability.py [--fills 20] [--twins 8] [--metrics FILE]
-        [--json FILE]
+    python benchmarks/field_predictability.py [--fills 20] [--twins 8] [--piles 16]
+        [--metrics FILE] [--json FILE]
 
 It drives the `validation` machine with operator op-v on gravel-0-64, as the validation set of
-the data sets issue does.
+the data sets issue does; `--machine`, `--operator` and `--material` choose others (the
+catalogue's names), for instance the training machine L576 with op-a.
 """
 
 from __future__ import annotations
@@ -33,15 +43,22 @@ import copy
 import json
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 import dreamfill.field.cycle as cycle
+from dreamfill.errors import ConfigError
 from dreamfill.field.machines import MACHINES
+from dreamfill.field.materials import MATERIALS
 from dreamfill.field.operators import make_controller
 from dreamfill.field.pile import make_piles
 from dreamfill.field.sim import GRAIN_TAU, LOADING, SENSOR_REL, SENSOR_STD, Field
 from dreamfill.signals import DT, OBSERVATIONS, prime_length
+
+NEAREST = 4
+"""Piles whose first 10 % come closest to a recording's, averaged for the deterministic
+prediction of the other-pile floor."""
 
 
 class TwinField(Field):
@@ -109,10 +126,18 @@ def sensor_limited_floor(floor: np.ndarray, sensor: np.ndarray) -> np.ndarray:
     return np.sqrt(p + r)
 
 
+class Setting(NamedTuple):
+    """Who digs what: catalogue names."""
+
+    machine: str = "validation"
+    operator: str = "op-v"
+    material: str = "gravel-0-64"
+
+
 def run_cycles(
-    n: int, seed: int, twins: int, one_step: bool, snap_at: dict[int, list[int]]
+    n: int, seed: int, twins: int, one_step: bool, snap_at: dict[int, list[int]], at: Setting
 ) -> tuple[list, TwinField]:
-    """The validation machine and op-v on n fresh gravel-0-64 piles, through a TwinField."""
+    """The machine and operator of `at` on n fresh piles of its material, through a TwinField."""
     made: list[TwinField] = []
 
     def make(*a, **kw):
@@ -124,11 +149,9 @@ def run_cycles(
     original, cycle.Field = cycle.Field, make  # simulate_cycles builds its Field by this name
     try:
         ss = np.random.SeedSequence([seed, 0xF1])
-        piles = make_piles(["gravel-0-64"] * n, seed=ss.spawn(1)[0])
-        ctrls = [make_controller("op-v", seed=i) for i in range(n)]
-        records, _ = cycle.simulate_cycles(
-            MACHINES["validation"], piles, ctrls, seed=ss.spawn(1)[0]
-        )
+        piles = make_piles([at.material] * n, seed=ss.spawn(1)[0])
+        ctrls = [make_controller(at.operator, seed=i) for i in range(n)]
+        records, _ = cycle.simulate_cycles(MACHINES[at.machine], piles, ctrls, seed=ss.spawn(1)[0])
     finally:
         cycle.Field = original
     return records, made[0]
@@ -165,6 +188,80 @@ def free_running(records: list, snaps: dict[int, TwinField], twins: int) -> tupl
     return sums, count
 
 
+class Replay:
+    """Replays one recording's loading commands from penetration (the last one held after)."""
+
+    name = "replay"
+
+    def __init__(self, commands: np.ndarray) -> None:
+        self.commands = np.asarray(commands, dtype=np.float64).reshape(-1, 3)
+
+    def reset(self) -> None:
+        pass
+
+    @classmethod
+    def batch(cls, controllers: list[Replay]) -> ReplayBatch:
+        return ReplayBatch([c.commands for c in controllers])
+
+    _make_many = batch
+
+
+class ReplayBatch:
+    """The batched form of `Replay`: each machine's loading sample counter."""
+
+    def __init__(self, commands: list[np.ndarray]) -> None:
+        longest = max(len(c) for c in commands)
+        self.cmds = np.stack([np.concatenate([c, np.repeat(c[-1:], longest - len(c), 0)])
+                              for c in commands])  # fmt: skip
+        self.k = np.zeros(len(commands), dtype=np.int64)
+
+    def act(self, obs: np.ndarray, active: np.ndarray, view: np.ndarray | None) -> np.ndarray:
+        rows = np.arange(len(self.k))
+        out = self.cmds[rows, np.minimum(self.k, self.cmds.shape[1] - 1)]
+        self.k += active
+        return out
+
+
+def loading_span(r) -> tuple[int, int]:
+    """(first scored sample, end) of a recording: from the sample after the dream's priming
+    (the first 10 % of its loading samples) to the exit."""
+    return r.penetration_index + prime_length(r.exit_index - r.penetration_index + 1) + 1, (
+        r.exit_index
+    )
+
+
+def other_piles(records: list, n_piles: int, seed: int, spread: np.ndarray, at: Setting) -> dict:
+    """The other-pile floor (see the module doc): squared errors [3, 6] summed (one pile at
+    random, the one nearest in the priming, the mean of the NEAREST nearest) and the count."""
+    done = [i for i, r in enumerate(records) if r.exit_index > r.penetration_index + 1]
+    ctrls = [Replay(records[i].act[records[i].penetration_index : records[i].exit_index])
+             for i in done for _ in range(n_piles)]  # fmt: skip
+    ss = np.random.SeedSequence([seed, 0xF2])
+    piles = make_piles([at.material] * len(ctrls), seed=ss.spawn(1)[0])
+    cands, _ = cycle.simulate_cycles(MACHINES[at.machine], piles, ctrls, seed=ss.spawn(1)[0])
+    sums, count = np.zeros((3, 6)), 0
+    for a, i in enumerate(done):
+        r = records[i]
+        start, end = loading_span(r)
+        prime = slice(r.penetration_index, start)
+        lag = start - r.penetration_index  # loading samples before the first scored one
+        runs = cands[a * n_piles : (a + 1) * n_piles]
+        length = min([end - start] + [c.exit_index - c.penetration_index - lag for c in runs])
+        if length <= 0:
+            continue
+        truth = r.obs[start : start + length].astype(np.float64)
+        first = [c.obs[c.penetration_index : c.penetration_index + lag] for c in runs]
+        dist = np.array([(((f - r.obs[prime]) / spread) ** 2).mean() for f in first])
+        free = np.stack([c.obs[c.penetration_index + lag :][:length] for c in runs])  # [M, L, 6]
+        err = ((free - truth) ** 2).sum(1)  # [M, 6]
+        nearest = np.argsort(dist, kind="stable")
+        sums[0] += err.mean(0)
+        sums[1] += err[nearest[0]]
+        sums[2] += ((free[nearest[:NEAREST]].mean(0) - truth) ** 2).sum(0)
+        count += length
+    return {"sums": sums, "count": count, "fillings": len(done)}
+
+
 def read_metrics(path: Path) -> dict:
     """An eval-wm metrics.json, or a clear exit naming what is missing."""
     try:
@@ -188,17 +285,34 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--fills", type=int, default=20, help="fillings (one batch)")
     p.add_argument("--twins", type=int, default=8, help="copies per step / per dream start")
+    p.add_argument(
+        "--piles",
+        type=int,
+        default=16,
+        help="other piles per recording for the other-pile floor (0: skip it)",
+    )
     p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--machine", default=Setting().machine, choices=sorted(MACHINES))
+    p.add_argument("--operator", default=Setting().operator, help="a field operator's name")
+    p.add_argument("--material", default=Setting().material, choices=sorted(MATERIALS))
     p.add_argument("--metrics", type=Path, help="an eval-wm metrics.json to compare with")
     p.add_argument("--json", type=Path, help="write the results here")
     args = p.parse_args()
-    if args.fills < 1 or args.twins < 2:
-        raise SystemExit(f"--fills must be >= 1 and --twins >= 2, got {args.fills}, {args.twins}")
+    if args.fills < 1 or args.twins < 2 or not (args.piles == 0 or args.piles >= NEAREST):
+        raise SystemExit(
+            f"--fills must be >= 1, --twins >= 2 and --piles 0 or >= {NEAREST}, got "
+            f"{args.fills}, {args.twins}, {args.piles}"
+        )
+    at = Setting(args.machine, args.operator, args.material)
+    try:
+        make_controller(at.operator)
+    except ConfigError as err:
+        raise SystemExit(f"--operator {at.operator!r}: {err}") from err
     metrics = read_metrics(args.metrics) if args.metrics is not None else None
     t0 = time.perf_counter()
 
     # Pass 1: the recordings and the one-step floor.
-    records, field = run_cycles(args.fills, args.seed, args.twins, True, {})
+    records, field = run_cycles(args.fills, args.seed, args.twins, True, {}, at)
     floor = np.sqrt(field.floor_sq / field.floor_n)
     sensor = np.sqrt(field.sensor_sq / field.floor_n)
     seen = sensor_limited_floor(floor, sensor)
@@ -209,7 +323,7 @@ def main() -> None:
         if r.exit_index > r.penetration_index:
             k0 = r.penetration_index + prime_length(r.exit_index - r.penetration_index + 1)
             snap_at.setdefault(k0, []).append(i)
-    again, field2 = run_cycles(args.fills, args.seed, args.twins, False, snap_at)
+    again, field2 = run_cycles(args.fills, args.seed, args.twins, False, snap_at, at)
     if not all(np.array_equal(a.obs, b.obs) for a, b in zip(records, again, strict=True)):
         raise RuntimeError("the field did not repeat its cycles with the same seeds")
     sums, count = free_running(records, field2.snaps, args.twins)
@@ -219,7 +333,11 @@ def main() -> None:
     def table(values: np.ndarray) -> dict:
         return dict(zip(OBSERVATIONS, values.tolist(), strict=True))
 
+    # Pass 3: the recorded commands on other piles.
+    piles = other_piles(records, args.piles, args.seed, spread, at) if args.piles else None
+
     result: dict = {
+        **at._asdict(),
         "fills": args.fills,
         "twins": args.twins,
         "seconds": time.perf_counter() - t0,
@@ -240,11 +358,24 @@ def main() -> None:
             "one_copy_rel": table(one_rmse / spread),
         },
     }
+    if piles is not None and piles["count"]:
+        rmse = np.sqrt(piles["sums"] / piles["count"])
+        result["other_pile"] = {
+            "piles": args.piles,
+            "nearest": NEAREST,
+            "scored_steps": piles["count"],
+            **{f"{name}_rel": table(rmse[j] / spread)
+               for j, name in enumerate(("random", "nearest", "nearest_mean"))},
+        }  # fmt: skip
     print(
-        f"field predictability: {args.fills} fillings, {args.twins} copies "
+        f"field predictability: {at.machine}, {at.operator}, {at.material}: {args.fills} "
+        f"fillings, {args.twins} copies "
         f"({result['seconds']:.0f} s); relative to each signal's spread"
     )
     head = f"{'signal':<11}{'h=1 floor':>10}{'via sensors':>12}{'dream floor':>12}{'one copy':>9}"
+    other = result.get("other_pile")
+    if other is not None:
+        head += f"{'other pile':>11}{'nearest':>9}{'mean ' + str(NEAREST):>8}"
     if metrics is not None:
         head += f"{'model h=1':>11}{'model dream':>12}"
     print(head)
@@ -254,6 +385,11 @@ def main() -> None:
             f"{result['h1']['sensor_limited_floor_rel'][k]:>12.3f}"
             f"{result['dream']['mean_floor_rel'][k]:>12.3f}{result['dream']['one_copy_rel'][k]:>9.3f}"
         )
+        if other is not None:
+            line += (
+                f"{other['random_rel'][k]:>11.3f}{other['nearest_rel'][k]:>9.3f}"
+                f"{other['nearest_mean_rel'][k]:>8.3f}"
+            )
         if metrics is not None:
             hz = metrics["horizons"]
             line += f"{hz['1']['rmse_rel'][k]:>11.3f}{hz['dream']['rmse_rel'][k]:>12.3f}"

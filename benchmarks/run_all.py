@@ -37,8 +37,8 @@ BENCHMARKS = {
     "dream": ("dream_speed.py", ["--compile"],
               ["--sizes", "1,256", "--trials", "1", "--seconds", "0.7",
                "--agreement-dreams", "200", "--agreement-seeds", "2"], True),
-    "field_predictability": ("field_predictability.py", [], ["--fills", "4", "--twins", "4"],
-                             True),
+    "field_predictability": ("field_predictability.py", [],
+                             ["--fills", "4", "--twins", "4", "--piles", "4"], True),
     "tick_latency": ("tick_latency.py", [], ["--ticks", "1000"], True),
 }  # fmt: skip
 
@@ -126,6 +126,11 @@ def rows(results: dict) -> list[tuple[str, str, object, str, str]]:
     for key, value in (_get(fp, "h1", "floor_rel") or {}).items():
         out.append(("field_predictability", f"h = 1 floor ÷ spread, {key}", value,
                     "— (a world model's h = 1 error cannot beat it)", "9"))  # fmt: skip
+    near = _get(fp, "other_pile", "nearest")
+    for key, value in (_get(fp, "other_pile", "nearest_mean_rel") or {}).items():
+        out.append(("field_predictability", f"h = dream, the field's physics on another pile "
+                    f"(mean of the {near} nearest in the priming) ÷ spread, {key}", value,
+                    "— (what knowing the physics but not the pile leaves)", "10"))  # fmt: skip
     return out
 
 
