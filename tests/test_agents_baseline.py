@@ -14,6 +14,7 @@ from dreamfill.agents.baseline import (
     commands_over,
     load_baseline,
     make_windows,
+    save_baseline,
     train_il,
     windows_of,
 )
@@ -76,6 +77,18 @@ def test_saved_and_reloaded_gives_the_same_commands(fills, tmp_path):
         from dreamfill.savedmodel import read_meta
 
         read_meta(tmp_path / "baseline", "wm_controller")
+
+
+def test_a_saved_net_reloads_to_the_commands_it_gave_before_saving(fills, tmp_path):
+    df, _ = fills
+    torch.manual_seed(3)
+    before = BaselineController(CNNPolicy(ILConfig()))
+    save_baseline(tmp_path / "b", before.net, "baseline", {"note": "untrained"})
+    obs = df.filter(pl.col("fill_id") == df["fill_id"].min()).sort("t")
+    obs = obs.select(["theta_tilt", "theta_lift", "f_tilt", "f_lift", "v", "tau_pull"]).to_numpy()
+    np.testing.assert_array_equal(
+        commands_over(load_baseline(tmp_path / "b"), obs), commands_over(before, obs)
+    )
 
 
 def test_batch_of_n_equals_n_singles_through_the_runtime(fills):

@@ -18,6 +18,7 @@ from dreamfill.agents.wm import (
     judge_in_every_dream,
     load_wm_controller,
     make_actor,
+    save_wm_controller,
     train_agent,
 )
 from dreamfill.controller import EntryProgram, Runtime
@@ -27,7 +28,7 @@ from dreamfill.errors import CheckpointError, ConfigError
 from dreamfill.field import MACHINES, make_controller, simulate_cycles
 from dreamfill.logs.worksite import FillsConfig, simulate_fills
 from dreamfill.signals import ACTIONS, OBSERVATIONS
-from dreamfill.worldmodel.checkpoint import save_checkpoint, world_members
+from dreamfill.worldmodel.checkpoint import load_checkpoint, save_checkpoint, world_members
 from dreamfill.worldmodel.model import ModelConfig, WorldModel
 
 torch.set_num_threads(1)
@@ -93,6 +94,30 @@ def test_ppo_in_the_dream_end_to_end_and_reload(data):
     (out / "last" / "world_model" / "weights.pt").write_bytes(b"x")
     with pytest.raises(CheckpointError, match="sha256"):
         load_wm_controller(out / "last")
+
+
+def test_a_saved_policy_reloads_to_the_commands_it_gave_before_saving(data, tmp_path):
+    root, path, fills = data
+    from dreamfill.agents.wm import _make_ppo
+
+    env = BatchedDreamEnv(2, root / "wm", path, seed=0)
+    config = AgentConfig(n_envs=2, n_steps=8)
+    ppo = _make_ppo(env, config, tmp_path / "tb")
+    entry = default_entry(fills)
+    ck = load_checkpoint(root / "wm")
+    before = WMController(ck.model, ck.normalizer, actor_from_policy(ppo.policy), entry)
+    save_wm_controller(tmp_path / "c", ppo.policy, root / "wm", entry, config, {})
+    after = load_wm_controller(tmp_path / "c")
+    obs, _ = recorded(fills, fills["fill_id"].max())
+    cmds = []
+    for c in (before, after):
+        carry, seq = c.initial(1), []
+        for o in obs:
+            carry, a = c.act(carry, o[None].astype(np.float32))
+            seq.append(a[0])
+        cmds.append(np.stack(seq))
+    np.testing.assert_array_equal(cmds[0], cmds[1])
+    assert np.ptp(cmds[0][after.entry_ticks :], axis=0).max() > 0  # the policy acted
 
 
 def test_actor_is_the_ppo_mean_action(data):

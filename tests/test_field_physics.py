@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from dreamfill.cycle import Phase
 from dreamfill.field import (
     MACHINES,
     MATERIALS,
@@ -120,8 +121,8 @@ def test_operators_fill_gravel_with_l576_to_8_11_t_in_4_12_s():
     assert np.abs(rec.obs[: rec.penetration_index - 5, 3]).max() < 60.0
     assert rec.peak_f_lift > 300.0
     # the phases are in order and the loading phase is marked
-    assert rec.phase[0] == 0 and rec.phase[rec.penetration_index] == 1
-    assert rec.phase[rec.exit_index] == 2 and (np.diff(rec.phase) >= 0).all()
+    assert rec.phase[0] == Phase.APPROACH and rec.phase[rec.penetration_index] == Phase.LOADING
+    assert rec.phase[rec.exit_index] == Phase.EXIT and (np.diff(rec.phase) >= 0).all()
 
 
 def _mass_time(material, seed):
@@ -169,7 +170,7 @@ def test_push_no_lift_gets_stuck_on_every_gravel_and_rock_pile():
     v_ground = np.full(len(mats), np.nan)
     while (field.phase < DONE).any():
         field.step(np.tile([0.0, 0.0, 1.0], (len(mats), 1)))
-        late = (field.phase == 1) & (field.t - field.t_phase > 6.0)
+        late = (field.phase == Phase.LOADING) & (field.t - field.t_phase > 6.0)
         v_ground = np.where(late, field.v_g, v_ground)
     assert np.nanmax(v_ground) < 0.05, v_ground
 
@@ -209,7 +210,7 @@ def test_pushing_without_lifting_slips_the_wheels_on_gravel():
     slip = np.zeros(len(mats))
     while (field.phase < DONE).any():
         field.step(np.tile([0.0, 0.0, 1.0], (len(mats), 1)))
-        loading = field.phase == 1
+        loading = field.phase == Phase.LOADING
         slip = np.maximum(slip, np.where(loading, field.v_w - field.v_g, 0.0))
     # on the slipperiest pile the traction limit μ·N is reached before the converter stalls:
     # the measured wheel speed v runs ahead of the ground speed

@@ -36,6 +36,7 @@ from dreamfill.dream.core import Dreamer
 from dreamfill.dream.priming import PrimingSet
 from dreamfill.logs.fills import FILLS_SCHEMA
 from dreamfill.signals import ACTION_REPEAT, ACTIONS, DT, OBSERVATIONS, T_LOAD_MAX, W1
+from dreamfill.table1 import KAPPA
 
 ERROR_TIMES = (0.225, 0.45, 0.9, 1.8, 3.6)
 """Times after the hand-over [s] at which the open-loop replay's state error is reported."""
@@ -141,7 +142,7 @@ def transfer_check(
     machine: str = "L576",
     n: int = 10,
     seed: int = 0,
-    kappa: float = 1.1,
+    kappa: float = KAPPA,
     repeats: int = 4,
     dream_episodes: int = 64,
 ) -> dict:

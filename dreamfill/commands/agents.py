@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from dreamfill.table1 import KAPPA
+
 # torch, SB3 and the field are imported inside the commands (`dreamfill --help` stays fast).
 
 
@@ -48,7 +50,7 @@ def register(app: typer.Typer) -> None:
         field_fillings: Annotated[
             int, typer.Option(help="field fillings per evaluation (0: none)")
         ] = 8,
-        kappa: Annotated[float, typer.Option(help="dream temperature (Table 1: 1.1)")] = 1.1,
+        kappa: Annotated[float, typer.Option(help="dream temperature (Table 1: 1.1)")] = KAPPA,
         guard: Annotated[
             str, typer.Option(help="ensemble guard: none, penalty (MOPO) or terminate (MOReL)")
         ] = "none",

@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from dreamfill.table1 import KAPPA
+
 # The field, torch and the agents are imported inside the commands (`dreamfill --help` stays
 # fast).
 
@@ -65,7 +67,7 @@ def register(app: typer.Typer) -> None:
             "gravel-0-64"
         ),
         dreams: Annotated[int, typer.Option(help="dreams per controller")] = 32,
-        kappa: Annotated[float, typer.Option(help="dream temperature")] = 1.1,
+        kappa: Annotated[float, typer.Option(help="dream temperature (Table 1: 1.1)")] = KAPPA,
         operator: Annotated[str, typer.Option(help="the expert called 'operator'")] = "op-a",
         seed: Annotated[int, typer.Option(help="seed")] = 0,
         field: Annotated[

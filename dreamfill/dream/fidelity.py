@@ -51,6 +51,7 @@ from dreamfill.signals import (
     W1,
     prime_length,
 )
+from dreamfill.table1 import KAPPA
 from dreamfill.worldmodel.model import MASS_INDEX, N_INPUTS, WorldModel, sample_mixture
 from dreamfill.worldmodel.rollout import Rollout
 
@@ -98,7 +99,7 @@ class CounterfactualConfig:
     """The validation machine."""
     operator: str = "op-v"
     """The operator who drives the first 10 % (unseen in training)."""
-    kappa: float = 1.1
+    kappa: float = KAPPA
     """The dream's temperature (Table 1)."""
     dream_repeats: int = 2
     """Dreams per program and state (κ > 0 draws differ); their mean is compared."""

@@ -12,7 +12,7 @@ from dreamfill.field.machines import Machine
 from dreamfill.field.materials import Material
 from dreamfill.field.pile import PileBatch, make_piles, relax
 from dreamfill.field.seeding import SeedLike
-from dreamfill.field.sim import DONE, LOADING, Field
+from dreamfill.field.sim import DONE, EXIT, LOADING, Field
 from dreamfill.signals import DT, T_LOAD_MAX
 
 
@@ -27,7 +27,7 @@ class CycleRecord:
     act: np.ndarray
     """Commands the machine received [n, 3] float32 in ACTIONS order (saturated)."""
     phase: np.ndarray
-    """Phase of each sample [n] int8: 0 approach, 1 loading, 2 exit."""
+    """Phase of each sample [n] int8, `dreamfill.cycle.Phase` (APPROACH, LOADING, EXIT)."""
     penetration_index: int
     """First loading sample (== n if the machine never penetrated)."""
     exit_index: int
@@ -153,7 +153,7 @@ def simulate_cycles(
         length = int(np.argmax(ph == DONE)) if (ph == DONE).any() else k
         ph = ph[:length]
         pen = int(np.argmax(ph == LOADING)) if (ph == LOADING).any() else length
-        ex = int(np.argmax(ph >= 2)) if (ph >= 2).any() else length
+        ex = int(np.argmax(ph >= EXIT)) if (ph >= EXIT).any() else length
         outcome = OUTCOMES[field.outcome[i]]
         records.append(
             CycleRecord(
