@@ -114,12 +114,33 @@ def select_rows(mask: np.ndarray, new: Carry, old: Carry) -> Carry:
     return tree_map(lambda a, b: _where_rows(mask, a, b), new, old)
 
 
+def _put_rows(index: np.ndarray, new: Any, old: Any) -> Any:
+    """A copy of `old` with rows `index` set to `new` (NumPy arrays or torch tensors)."""
+    if hasattr(old, "index_put_"):
+        import torch
+
+        out = old.clone()
+        out[torch.as_tensor(index, device=old.device)] = new.to(old.device, old.dtype)
+        return out
+    out = np.array(old, copy=True)
+    out[index] = new
+    return out
+
+
 def reset_rows(controller: Controller, carry: Carry, mask: np.ndarray) -> Carry:
-    """`carry` with the rows in `mask` [n] replaced by fresh ones (`controller.initial`)."""
+    """`carry` with the rows in `mask` [n] replaced by fresh ones.
+
+    `controller.initial` is asked for exactly the fresh rows, in row order, so a controller
+    that gives each new filling its own random stream (the scripted operators) starts the same
+    fillings whether its machines run as one batch or one by one.
+    """
     mask = np.asarray(mask, dtype=bool)
     if not mask.any():
         return carry
-    return select_rows(mask, controller.initial(len(mask)), carry)
+    index = np.flatnonzero(mask)
+    return tree_map(
+        lambda new, old: _put_rows(index, new, old), controller.initial(len(index)), carry
+    )
 
 
 def take_rows(carry: Carry, index: Any) -> Carry:

@@ -34,3 +34,21 @@ def test_runs_on_the_field_saved_and_by_name(tmp_path):
     assert fresh.impl.shape == (2,)
     with pytest.raises(ConfigError, match="unknown controller"):
         save_operator(tmp_path / "bad", "op-zz")
+
+
+@pytest.mark.parametrize("name", ["op-a", "random"])
+def test_batch_of_n_equals_n_singles_through_the_runtime(name):
+    from test_controller import loading_obs  # tests/ is on sys.path under pytest
+
+    from dreamfill.controller import Runtime
+
+    n, t_len = 3, 120
+    obs = loading_obs(t_len, n, seed=5)
+    # two controllers of one seed: row i of the batch and the i-th single get stream (seed, i)
+    batch = Runtime(ScriptedController(name, seed=2), n)
+    one = ScriptedController(name, seed=2)
+    singles = [Runtime(one, 1) for _ in range(n)]
+    for k in range(t_len):
+        together = batch.tick(obs[k])
+        alone = np.concatenate([s.tick(obs[k, [i]]) for i, s in enumerate(singles)])
+        np.testing.assert_array_equal(together, alone)

@@ -120,6 +120,26 @@ def test_a_saved_policy_reloads_to_the_commands_it_gave_before_saving(data, tmp_
     assert np.ptp(cmds[0][after.entry_ticks :], axis=0).max() > 0  # the policy acted
 
 
+def test_batch_of_n_equals_n_singles_through_the_runtime(data):
+    from test_controller import loading_obs  # tests/ is on sys.path under pytest
+
+    root, _, fills = data
+    ck = load_checkpoint(root / "wm")
+    torch.manual_seed(1)
+    actor = make_actor(len(OBSERVATIONS) + 2 * ck.model.hidden_size)
+    ctrl = WMController(ck.model, ck.normalizer, actor, default_entry(fills))
+    n, t_len = 3, ctrl.entry_ticks + 80
+    obs = loading_obs(t_len, n, seed=4)
+    batch, singles = Runtime(ctrl, n), [Runtime(ctrl, 1) for _ in range(n)]
+    sent = []
+    for k in range(t_len):
+        together = batch.tick(obs[k])
+        alone = np.concatenate([s.tick(obs[k, [i]]) for i, s in enumerate(singles)])
+        np.testing.assert_allclose(together, alone, atol=1e-6)
+        sent.append(together)
+    assert np.ptp(np.stack(sent)[-40:], axis=0).max() > 0  # the policy acted
+
+
 def test_actor_is_the_ppo_mean_action(data):
     root, path, fills = data
     from dreamfill.agents.wm import _make_ppo
