@@ -37,6 +37,7 @@ import polars as pl
 import torch
 from gymnasium import spaces
 
+from dreamfill.cycle import reward
 from dreamfill.dataset import Normalizer
 from dreamfill.errors import ConfigError
 from dreamfill.signals import ACT_HIGH, ACT_LOW, ACTION_REPEAT, ACTIONS, DT, OBSERVATIONS, W1
@@ -151,11 +152,6 @@ def make_dreamer(
     )
     return Dreamer(world, norm, priming, kappa, source, precision=precision, compile=compile,
                    mass=mass)
-
-
-def reward(mass_kg: np.ndarray, w1: float) -> np.ndarray:
-    """Terminal reward of Eq. (14): min(m / w1, 1)."""
-    return np.minimum(mass_kg / w1, 1.0)
 
 
 def dream_infos(dreamer: Dreamer, dream: Dream, fills: np.ndarray) -> list[dict]:
@@ -291,7 +287,7 @@ class DreamEnv(gym.Env):
             terminated, truncated = True, False
         info = self._info()
         info["stuck"] = bool(stuck[0])
-        r = float(reward(np.array([info["predicted_mass"]]), self.w1)[0]) if exited[0] else 0.0
+        r = float(reward(info["predicted_mass"], bool(exited[0]), self.w1))
         u = max(info["disagreement_x"], info["disagreement_m"])
         rs, ts, tr, halted = self.guard.apply(
             np.array([r]), np.array([terminated]), np.array([truncated]), np.array([u])

@@ -25,6 +25,7 @@ import torch
 from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
+from dreamfill.cycle import reward
 from dreamfill.dataset import Normalizer
 from dreamfill.errors import ConfigError
 from dreamfill.signals import ACTION_REPEAT, W1
@@ -39,7 +40,6 @@ from .env import (
     dream_infos,
     make_dreamer,
     observation_space,
-    reward,
 )
 from .priming import Filter
 from .table1 import KAPPA
@@ -161,7 +161,7 @@ class BatchedDreamEnv(VecEnv):
         for info, s in zip(infos, stuck, strict=True):
             info["stuck"] = bool(s)
         mass = np.array([info["predicted_mass"] for info in infos])
-        rewards = np.where(exited, reward(mass, self.w1), 0.0).astype(np.float32)
+        rewards = reward(mass, exited, self.w1).astype(np.float32)
         if self.time_limit == "fail":
             terminated, truncated = exited | stuck | limited, np.zeros(n, dtype=bool)
         else:

@@ -12,11 +12,12 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from dreamfill.cycle import reward
 from dreamfill.field.cycle import CycleRecord, simulate_cycles
 from dreamfill.field.machines import MACHINES, Machine
 from dreamfill.field.materials import MATERIALS
 from dreamfill.field.operators import OPERATORS, REFERENCE_POLICIES, make_controller
-from dreamfill.signals import DT, FILTER_MAX_TIME, FILTER_MIN_MASS, OBSERVATIONS, W1
+from dreamfill.signals import DT, FILTER_MAX_TIME, FILTER_MIN_MASS, OBSERVATIONS
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,7 @@ def summarise(records: Sequence[CycleRecord], machine: Machine | None = None) ->
         "success_rate": float(success.mean()),
         "stuck_rate": float(np.mean([r.outcome == "stuck" for r in records])),
         "filter_pass": float(np.mean((time < FILTER_MAX_TIME) & (mass > FILTER_MIN_MASS))),
-        "score": float(np.mean(success * np.minimum(mass / W1, 1.0))),
+        "score": float(np.mean(reward(mass, success))),
         "peak_f_lift": float(np.median([r.peak_f_lift for r in records])),
         "peak_f_tilt": float(np.median([r.peak_f_tilt for r in records])),
         "peak_power": float(np.max([r.peak_power for r in records])),

@@ -7,7 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from dreamfill.cycle import OUTCOMES
+from dreamfill.cycle import OUTCOMES, reward
 from dreamfill.errors import ConfigError
 from dreamfill.field.machines import MACHINES, Machine
 from dreamfill.field.materials import MATERIALS, Material
@@ -103,5 +103,5 @@ class FieldEnv(gym.Env):
             "success": outcome == "filled",
             "outcome": outcome,
         }
-        reward = min(mass / self.w1, 1.0) if outcome == "filled" else 0.0
-        return obs, float(reward), outcome != "truncated", outcome == "truncated", info
+        r = float(reward(mass, outcome == "filled", self.w1))
+        return obs, r, outcome != "truncated", outcome == "truncated", info

@@ -31,7 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from dreamfill.cycle import APPROACH_MAX, EXIT_TIME, OUTCOMES
+from dreamfill.cycle import APPROACH_MAX, EXIT_TIME, OUTCOMES, reward
 from dreamfill.errors import ConfigError
 from dreamfill.field.machines import MACHINES, Machine
 from dreamfill.field.materials import MATERIALS, Material
@@ -114,9 +114,8 @@ def discounted_return(
 ) -> np.ndarray:
     """The paper's discounted return of fillings: γ^(loading time / 225 ms) · min(m / w1, 1)
     when filled, 0 when stuck or truncated (Eq. 14; the reward comes once, at the end)."""
-    reward = np.where(np.asarray(outcome) == FILLED, np.minimum(np.asarray(mass) / w1, 1.0), 0.0)
     steps = np.nan_to_num(np.asarray(loading_time, dtype=np.float64), nan=0.0) / AGENT_DT
-    return gamma**steps * reward
+    return gamma**steps * reward(mass, np.asarray(outcome) == FILLED, w1)
 
 
 def heaped_mass(machine: Machine, piles: PileBatch) -> np.ndarray:
