@@ -34,6 +34,7 @@ Every decision is taken on the observation of the sample it is given (the sample
 
 from __future__ import annotations
 
+import math
 from enum import IntEnum
 from typing import Any, NamedTuple
 
@@ -87,6 +88,8 @@ V_STILL = 0.05
 """Wheel speeds [m/s] at or below this add no travel (a dead band over the sensor noise)."""
 LOAD_STEPS_MAX = round(T_LOAD_MAX / DT)
 """Samples from the first loading sample to the time limit (22.5 s / 15 ms = 1 500)."""
+STUCK_STEPS = math.ceil(STUCK_TIME / DT - 1e-6)
+"""Samples without progress that make a filling stuck (STUCK_TIME at DT: 134)."""
 
 _TILT = OBSERVATIONS.index("theta_tilt")
 _LIFT = OBSERVATIONS.index("theta_lift")
@@ -103,6 +106,13 @@ def penetrates(f_lift: Any, threshold: float = F_LIFT_PENETRATION) -> Any:
 def reached_exit(theta_tilt: Any, threshold: float = THETA_TILT_EXIT) -> Any:
     """The loading phase is over: the tilt angle [deg] at or past the exit angle."""
     return theta_tilt >= threshold
+
+
+def ended_by_count(steps_loading: Any, steps_since_progress: Any) -> tuple[Any, Any]:
+    """(stuck, timed out) of fillings counted in samples of DT from the first loading sample:
+    `cycle_step`'s stuck and time-limit rules for a run that counts samples (the dream).
+    NumPy or torch."""
+    return steps_since_progress >= STUCK_STEPS, steps_loading >= LOAD_STEPS_MAX
 
 
 def reward(mass: Any, filled: Any, w1: float = W1) -> Any:

@@ -181,3 +181,16 @@ def test_loading_spans_series_form():
     tilt = np.array([0, 0, 0, 45, 45, 0, 0, 0, 0], dtype=float)
     starts, ends = loading_spans(f, tilt)
     assert starts.tolist() == [2, 6] and ends.tolist() == [3, 9]
+
+
+def test_the_counted_ends_are_the_timed_ones():
+    """`ended_by_count` (the dream's samples) ends where `cycle_step`'s clock does."""
+    from dreamfill.cycle import LOAD_STEPS_MAX, STUCK_STEPS, ended_by_count
+    from dreamfill.signals import DT, STUCK_TIME, T_LOAD_MAX
+
+    assert (STUCK_STEPS - 1) * DT < STUCK_TIME - 1e-9 <= STUCK_STEPS * DT
+    assert (LOAD_STEPS_MAX - 1) * DT < T_LOAD_MAX - 1e-9 <= LOAD_STEPS_MAX * DT
+    stuck, limited = ended_by_count(
+        np.array([LOAD_STEPS_MAX - 1, LOAD_STEPS_MAX]), np.array([STUCK_STEPS - 1, STUCK_STEPS])
+    )
+    assert stuck.tolist() == [False, True] and limited.tolist() == [False, True]

@@ -36,10 +36,10 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from dreamfill.cycle import progress_step
+from dreamfill.cycle import LOAD_STEPS_MAX, ended_by_count, progress_step, reached_exit
 from dreamfill.dataset import Normalizer
 from dreamfill.errors import CheckpointError, ConfigError, UserError
-from dreamfill.signals import ACTIONS, DT, OBSERVATIONS, STUCK_TIME, T_LOAD_MAX, THETA_TILT_EXIT
+from dreamfill.signals import ACTIONS, DT, OBSERVATIONS
 from dreamfill.worldmodel.checkpoint import load_ensemble
 from dreamfill.worldmodel.model import MASS_INDEX, N_INPUTS, N_TARGETS, Mixture, WorldModel
 from dreamfill.worldmodel.rollout import PRECISIONS, Rollout, mixture_mean
@@ -50,10 +50,8 @@ from .priming import PrimingSet
 MASS_RULES = ("followed", "mean")
 """Which m̂ a dream of an ensemble reports (see the module doc)."""
 
-K_MAX = round(T_LOAD_MAX / DT)
-"""Model steps from the first loading sample to the time limit (22.5 s / 15 ms = 1 500)."""
-STUCK_STEPS = math.ceil(STUCK_TIME / DT - 1e-6)
-"""Model steps without progress that end a dream as stuck (the cycle's STUCK_TIME: 134)."""
+K_MAX = LOAD_STEPS_MAX
+"""Model steps from the first loading sample to the time limit (the cycle's 1 500)."""
 THETA_TILT = OBSERVATIONS.index("theta_tilt")
 THETA_LIFT = OBSERVATIONS.index("theta_lift")
 V = OBSERVATIONS.index("v")
@@ -329,7 +327,8 @@ class Dreamer(Rollout):
         moved, *new = progress_step(*old, lift, tilt, v, DT)
         marks = torch.where(alive[:, None], torch.stack(new, 1), marks)
         kp = torch.where(alive & moved, k, kp)
-        ended = alive & ((tilt >= THETA_TILT_EXIT) | (k - kp >= STUCK_STEPS) | (k >= K_MAX))
+        stuck, limited = ended_by_count(k, k - kp)
+        ended = alive & (reached_exit(tilt) | stuck | limited)
         return done | ended, ended, marks, kp
 
     def _decode_ends(self, x):
@@ -341,9 +340,10 @@ class Dreamer(Rollout):
         precedence. An ended dream is frozen (x̂, k and the progress step stay as they were),
         so its state now is the one it ended in: one test at the end of an agent step gives
         what testing at every model step gave, with fewer ops per step."""
-        exited = done & (self._decode_ends(x)[1] >= THETA_TILT_EXIT)
-        stuck = done & ~exited & (k - kp >= STUCK_STEPS)
-        return exited, stuck, done & ~exited & ~stuck & (k >= K_MAX)
+        stuck, limited = ended_by_count(k, k - kp)
+        exited = done & reached_exit(self._decode_ends(x)[1])
+        stuck = done & ~exited & stuck
+        return exited, stuck, done & ~exited & ~stuck & limited
 
     def _head_and_sample(self, h, x, m, k, done, marks, kp, u, eps):
         """MDN head on the new h, sampling at κ, freezing of ended dreams, end tests."""
