@@ -23,8 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -35,6 +33,7 @@ from tqdm import tqdm
 
 from dreamfill.dataset import Normalizer
 from dreamfill.dream import BatchedDreamEnv, DreamEnv
+from dreamfill.savedmodel import write_text_atomic
 from dreamfill.signals import ACTION_REPEAT, DT, OBSERVATIONS
 from dreamfill.worldmodel.model import N_INPUTS, WorldModel, sample
 from dreamfill.worldmodel.presets import model_config
@@ -219,11 +218,7 @@ def agreement(env_kwargs: dict, n: int, seeds: int) -> dict:
 
 def write_json(path: Path, result: dict) -> None:
     """Atomically (temporary file, then rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(result, f, indent=2)
-    Path(tmp).replace(path)
+    write_text_atomic(path, json.dumps(result, indent=2))
 
 
 def main() -> None:

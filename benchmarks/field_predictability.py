@@ -54,6 +54,7 @@ from dreamfill.field.materials import MATERIALS
 from dreamfill.field.operators import make_controller
 from dreamfill.field.pile import make_piles
 from dreamfill.field.sim import GRAIN_TAU, LOADING, SENSOR_REL, SENSOR_STD, Field
+from dreamfill.savedmodel import write_text_atomic
 from dreamfill.signals import DT, OBSERVATIONS, prime_length
 
 NEAREST = 4
@@ -395,9 +396,7 @@ def main() -> None:
             line += f"{hz['1']['rmse_rel'][k]:>11.3f}{hz['dream']['rmse_rel'][k]:>12.3f}"
         print(line)
     if args.json is not None:
-        tmp = args.json.with_name(f".{args.json.name}.tmp")
-        tmp.write_text(json.dumps(result, indent=2))
-        tmp.replace(args.json)
+        write_text_atomic(args.json, json.dumps(result, indent=2))
         print(f"wrote {args.json}")
 
 

@@ -22,6 +22,7 @@ from tqdm import tqdm  # noqa: E402
 
 from dreamfill.field import MACHINES, Field, FieldEnv, make_piles  # noqa: E402
 from dreamfill.field.sim import DONE  # noqa: E402
+from dreamfill.savedmodel import write_text_atomic
 from dreamfill.signals import DT  # noqa: E402
 
 
@@ -76,9 +77,7 @@ def main() -> None:
     print(f"FieldEnv step: {result['env_step_us']:.0f} us (15 ms simulated)")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(f".{args.json.name}.tmp")
-        tmp.write_text(json.dumps(result, indent=2))
-        tmp.replace(args.json)
+        write_text_atomic(args.json, json.dumps(result, indent=2))
 
 
 if __name__ == "__main__":

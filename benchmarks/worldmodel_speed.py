@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 from dreamfill.dataset import Batch
+from dreamfill.savedmodel import write_text_atomic
 from dreamfill.worldmodel.model import N_INPUTS, N_TARGETS, WorldModel
 from dreamfill.worldmodel.presets import MODEL_PRESETS
 from dreamfill.worldmodel.train import autocast, cpu_has_native_bf16, sequence_nll
@@ -165,9 +166,7 @@ def main() -> None:
         )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(f".{args.json.name}.tmp")
-        tmp.write_text(json.dumps(results, indent=2) + "\n")
-        tmp.replace(args.json)
+        write_text_atomic(args.json, json.dumps(results, indent=2) + "\n")
         print(f"wrote {args.json}")
 
 

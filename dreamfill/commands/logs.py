@@ -12,6 +12,7 @@ import polars as pl
 import typer
 
 from dreamfill.errors import UserError, check_out_dir, check_out_file
+from dreamfill.savedmodel import write_text_atomic
 
 
 @contextmanager
@@ -150,9 +151,7 @@ def register(app: typer.Typer) -> None:
             "empty": stats.empty,
             "gaps": stats.gaps,
         }
-        tmp = sidecar.with_name(f".{sidecar.name}.tmp")
-        tmp.write_text(json.dumps(info, indent=2))
-        tmp.replace(sidecar)
+        write_text_atomic(sidecar, json.dumps(info, indent=2))
         typer.echo(
             f"wrote {out}: {stats.fillings} fillings from {len(paths)} log(s), "
             f"{stats.rows} samples; dropped {stats.no_weighing} without a weighing, "

@@ -23,8 +23,6 @@ runtime and the CAN node run an .onnx file as they run a controller directory.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -37,6 +35,7 @@ from torch import nn
 import dreamfill
 from dreamfill.controller import EntryProgram
 from dreamfill.errors import CheckpointError
+from dreamfill.savedmodel import atomic_file
 from dreamfill.signals import ACTIONS, OBSERVATIONS
 
 FORMAT = "dreamfill-tick/1"
@@ -72,10 +71,7 @@ def export_tick(module: nn.Module, path: str | Path, batch: int = 2) -> Path:
     inputs = ["obs", *(f"state_{i}" for i in range(n_state))]
     outputs = ["action", *(f"state_out_{i}" for i in range(n_state))]
     axes = {name: {0: "n"} for name in (*inputs, *outputs)}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_file(path) as tmp:
         # The TorchScript-based exporter: it needs no onnxscript and traces the tick as is.
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
@@ -114,9 +110,6 @@ def export_tick(module: nn.Module, path: str | Path, batch: int = 2) -> Path:
             entry.key, entry.value = key, value
         onnx.checker.check_model(model)
         onnx.save(model, tmp)
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
     return path
 
 

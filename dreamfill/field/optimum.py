@@ -39,6 +39,7 @@ from dreamfill.field.operators import OPERATORS, make_controller
 from dreamfill.field.pile import PileBatch, make_piles
 from dreamfill.field.seeding import seed_sequences
 from dreamfill.field.sim import DONE, LOADING, Field
+from dreamfill.savedmodel import atomic_file
 from dreamfill.signals import ACT_HIGH, ACT_LOW, AGENT_DT, DT, T_LOAD_MAX, W1
 from dreamfill.table1 import TABLE1
 
@@ -876,8 +877,7 @@ def plot_program(config: OptimumConfig, material: str, x: np.ndarray, path: str 
     )
     fig.tight_layout()
     path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=110)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=110, format=path.suffix.lstrip(".") or "png")
     plt.close(fig)
-    tmp.replace(path)
     return path

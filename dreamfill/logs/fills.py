@@ -13,6 +13,7 @@ import polars as pl
 from dreamfill.errors import LogError
 from dreamfill.logs.contract import check_fill_identity, check_plausible_fills, check_ranges
 from dreamfill.logs.log import READ_ERRORS
+from dreamfill.savedmodel import atomic_file
 from dreamfill.signals import ACTIONS, OBSERVATIONS
 
 PER_SAMPLE: dict[str, pl.DataType] = {
@@ -92,8 +93,6 @@ def write_fills(df: pl.DataFrame, path: str | Path) -> Path:
     """Validate and write atomically (temporary file, then rename)."""
     path = Path(path)
     df = validate_fills(df, path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    df.write_parquet(tmp)
-    tmp.replace(path)
+    with atomic_file(path) as tmp:
+        df.write_parquet(tmp)
     return path

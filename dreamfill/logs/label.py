@@ -31,6 +31,7 @@ from dreamfill.cycle import loading_spans, penetrates
 from dreamfill.errors import ConfigError, LogError, check_keys, number, read_toml
 from dreamfill.logs.fills import FILLS_SCHEMA, PER_SAMPLE, validate_fills
 from dreamfill.logs.log import READ_ERRORS, GapReport, iter_log
+from dreamfill.savedmodel import atomic_file
 from dreamfill.signals import DT, F_LIFT_PENETRATION, THETA_TILT_EXIT
 
 UNKNOWN = "unknown"
@@ -438,27 +439,25 @@ def label_logs(
         if target.exists() and not overwrite:
             raise UserError(f"{target}: exists already; not overwriting (remove it or pick --out)")
         target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
     stats = LabelStats()
     writer: pq.ParquetWriter | None = None
     all_events: list[pl.DataFrame] = []
     try:
-        for path in tqdm(paths, desc="label", unit="log", disable=not progress):
-            for events, fills in label_log(path, config, piles, stats.fillings, stats):
-                table = validate_fills(fills, out).to_arrow()
-                if writer is None:
-                    writer = pq.ParquetWriter(tmp, table.schema)
-                writer.write_table(table)
-                all_events.append(events)
-        if writer is None:
-            raise LogError(f"no bucket fillings found in {len(paths)} log(s); nothing written")
-        writer.close()
-        writer = None
-        if events_out:
-            ev_tmp = Path(events_out).with_name(f".{Path(events_out).name}.tmp")
-            pl.concat(all_events).write_parquet(ev_tmp)
-            ev_tmp.replace(events_out)
-        tmp.replace(out)
+        with atomic_file(out) as tmp:
+            for path in tqdm(paths, desc="label", unit="log", disable=not progress):
+                for events, fills in label_log(path, config, piles, stats.fillings, stats):
+                    table = validate_fills(fills, out).to_arrow()
+                    if writer is None:
+                        writer = pq.ParquetWriter(tmp, table.schema)
+                    writer.write_table(table)
+                    all_events.append(events)
+            if writer is None:
+                raise LogError(f"no bucket fillings found in {len(paths)} log(s); nothing written")
+            writer.close()
+            writer = None
+            if events_out:
+                with atomic_file(events_out) as ev_tmp:
+                    pl.concat(all_events).write_parquet(ev_tmp)
     finally:
         if writer is not None:
             writer.close()

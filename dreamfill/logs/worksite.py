@@ -47,6 +47,7 @@ from dreamfill.field import (
 from dreamfill.logs.fills import FILLS_SCHEMA, write_fills
 from dreamfill.logs.log import CHUNK_ROWS, LOG_SCHEMA, LogWriter
 from dreamfill.logs.segments import between
+from dreamfill.savedmodel import atomic_file, write_text_atomic
 from dreamfill.signals import ACTIONS, DT, OBSERVATIONS
 
 T0 = 1_714_550_400.0
@@ -247,10 +248,8 @@ class _Day:
     def close(self) -> None:
         self.flush()
         self.writer.close()
-        truth_dir = self.out / "truth"
-        tmp = truth_dir / f".{self.name}.parquet.tmp"
-        pl.DataFrame(self.truth, schema=TRUTH_SCHEMA).write_parquet(tmp)
-        tmp.replace(truth_dir / f"{self.name}.parquet")
+        with atomic_file(self.out / "truth" / f"{self.name}.parquet") as tmp:
+            pl.DataFrame(self.truth, schema=TRUTH_SCHEMA).write_parquet(tmp)
 
     def abort(self) -> None:
         self.writer.abort()
@@ -354,9 +353,8 @@ def simulate_worksite(config: WorksiteConfig, out: str | Path, progress: bool = 
     piles = pl.DataFrame(list(visits.values())).select(
         "site", "machine", "t_start", "t_end", "pile", "material"
     )
-    tmp = out / f".piles-{tag}.parquet.tmp"
-    piles.write_parquet(tmp)
-    tmp.replace(side[0])
+    with atomic_file(side[0]) as tmp:
+        piles.write_parquet(tmp)
     info = {
         "field_version": FIELD_VERSION,
         "config": asdict(config),
@@ -366,9 +364,7 @@ def simulate_worksite(config: WorksiteConfig, out: str | Path, progress: bool = 
         "outcomes": outcomes,
         "gaps": gaps,
     }
-    tmp = side[1].with_name(f".{side[1].name}.tmp")
-    tmp.write_text(json.dumps(info, indent=2))
-    tmp.replace(side[1])
+    write_text_atomic(side[1], json.dumps(info, indent=2))
     return info
 
 
@@ -550,8 +546,6 @@ def simulate_fills(config: FillsConfig, out: str | Path, progress: bool = True) 
         frames.append(df)
     fills = pl.concat(frames)
     write_fills(fills, out)
-    tmp = out.with_name(f".{out.stem}.json.tmp")
     meta = {"field_version": FIELD_VERSION, "config": asdict(config), "fillings": fid}
-    tmp.write_text(json.dumps(meta, indent=2))
-    tmp.replace(out.with_suffix(".json"))
+    write_text_atomic(out.with_suffix(".json"), json.dumps(meta, indent=2))
     return fills
