@@ -288,6 +288,14 @@ def _check_action(action: Any, n: int, name: str) -> np.ndarray:
     return a
 
 
+def decides(tick: Any, n_entry: int, hold: int) -> Any:
+    """Whether the command changes at each loading tick (`tick` counted from penetration,
+    NumPy or torch): from the end of the entry program (`n_entry` ticks) on, every `hold`
+    ticks. The runtime's schedule, which a controller that must know what was sent (the world
+    model beside `wm_controller`) and a runtime in the dream (`dream.drive`) read too."""
+    return (tick >= n_entry) & ((tick - n_entry) % hold == 0)
+
+
 def run_tick(
     controller: Controller,
     state: RuntimeState,
@@ -324,7 +332,7 @@ def run_tick(
             command[in_entry] = entry.commands[tick[in_entry]]
         controlled = loading & ~in_entry
         hold = max(int(getattr(controller, "hold", 1)), 1)
-        change = controlled & ((tick - n_entry) % hold == 0)
+        change = loading & decides(tick, n_entry, hold)
         bad = change & ~np.isfinite(action).all(axis=1)
         fault = fault | bad
         held[change] = np.clip(np.nan_to_num(action[change]), ACT_LOW, ACT_HIGH)

@@ -92,7 +92,7 @@ from torch import nn
 
 from dreamfill import savedmodel
 from dreamfill.agents.fieldrun import run_fillings
-from dreamfill.controller import EntryProgram
+from dreamfill.controller import EntryProgram, decides
 from dreamfill.cycle import reward
 from dreamfill.dataset import Normalizer, fingerprint
 from dreamfill.dream.core import MASS_RULES
@@ -337,7 +337,7 @@ class WMController:
         k = torch.as_tensor(carry.tick, device=self.device)
         a = torch.as_tensor(carry.last, device=self.device).clone()
         n_entry = self.entry_ticks
-        decide = (k >= n_entry) & ((k - n_entry) % self.hold == 0)
+        decide = decides(k, n_entry, self.hold)
         if bool(decide.any()):
             z = self.policy_input(carry, o)
             pol = torch.clamp(self.actor(z[decide]), self._low, self._high)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dreamfill.controller import select_rows
+from dreamfill.controller import decides, select_rows
 from dreamfill.cycle import reward
 from dreamfill.dream.core import K_MAX
 from dreamfill.signals import ACT_HIGH, ACT_LOW, ACTION_REPEAT, DT, OBS_HIGH, OBS_LOW
@@ -57,7 +57,7 @@ def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int,
         runaway |= ~done & ((obs <= OBS_LOW) | (obs >= OBS_HIGH)).any(axis=1)
         carry, action = controller.act(carry, obs)
         action = np.asarray(action.detach().cpu() if hasattr(action, "detach") else action)
-        change = (k >= n_entry) & ((k - n_entry) % hold == 0)
+        change = decides(k, n_entry, hold)
         held[change] = np.clip(np.nan_to_num(action[change]), ACT_LOW, ACT_HIGH)
         command = held.copy()
         in_entry = k < n_entry
