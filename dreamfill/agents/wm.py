@@ -988,8 +988,7 @@ def train_agent(
                 "members' dreams, but it holds one world model (train-wm --ensemble K, K >= 2)"
             )
         # Building the judges' models draws from torch's generator: PPO's draws must not
-        # depend on it. (Saving best/ draws too, so runs under different `select` part at
-        # the first evaluation where only one of them saves best/.)
+        # depend on it (nor on the evaluations', `evaluate` below).
         with torch.random.fork_rng():
             judge = MemberDreams(members, data, config, prime_ticks)
     best_reward = max((e.get(best_key, -np.inf) for e in evals), default=-np.inf)
@@ -1006,39 +1005,42 @@ def train_agent(
 
     def evaluate() -> dict:
         nonlocal best_reward
-        t0 = time.perf_counter()
-        row = {"episodes": float(done_eps), "timesteps": float(ppo.num_timesteps)}
-        dream = evaluate_in_dream(ppo, eval_env, config.eval_dreams, config.seed + 1)
-        row |= {f"dream_{k}": v for k, v in dream.items()}
-        ctrl = WMController(world.model, world.normalizer, actor_from_policy(ppo.policy),
-                            entry, config.device)  # fmt: skip
-        if judge is not None:
-            scored = [j for j in range(len(members))
-                      if config.select == "every" or j != config.member]  # fmt: skip
-            returns = dict(zip(scored, judge.returns(ctrl, scored), strict=True))
-            row["others_return"] = float(np.mean([r for j, r in returns.items()
-                                                  if j != config.member]))  # fmt: skip
-            if config.select == "every":
-                row["all_return"] = float(np.mean(list(returns.values())))
-        if config.field_fillings and materials:
-            seed = config.seed + 104_729 + len(evals)
-            field = evaluate_in_field(ctrl, config, materials, seed, config.w1)
-            row |= {f"field_{k}": v for k, v in field.items()}
-        evals.append(row)
-        if getattr(ppo, "_logger", None) is not None:  # none before learn (the start's eval)
-            for k, v in row.items():
-                ppo.logger.record(f"eval/{k}", v)
-        save(last_dir, True, row)
-        if row.get(best_key, -np.inf) > best_reward:
-            best_reward = row[best_key]
-            save(best_dir, False, row)
-        savedmodel.write_text_atomic(out / "curves.csv", savedmodel.csv_text(curves))
-        savedmodel.write_text_atomic(out / "eval.csv", savedmodel.csv_text(evals))
-        plot_fig13(curves, evals, out / "fig13.png")
-        spent = time.perf_counter() - t0
-        timer.eval += spent
-        timer._mark += spent  # not part of the rollout it interrupted
-        return row
+        # Evaluating and saving draw from torch's generator (the actor is rebuilt): fork it,
+        # so PPO's own draws, and what it learns, do not depend on when or how it is evaluated.
+        with torch.random.fork_rng():
+            t0 = time.perf_counter()
+            row = {"episodes": float(done_eps), "timesteps": float(ppo.num_timesteps)}
+            dream = evaluate_in_dream(ppo, eval_env, config.eval_dreams, config.seed + 1)
+            row |= {f"dream_{k}": v for k, v in dream.items()}
+            ctrl = WMController(world.model, world.normalizer, actor_from_policy(ppo.policy),
+                                entry, config.device)  # fmt: skip
+            if judge is not None:
+                scored = [j for j in range(len(members))
+                          if config.select == "every" or j != config.member]  # fmt: skip
+                returns = dict(zip(scored, judge.returns(ctrl, scored), strict=True))
+                row["others_return"] = float(np.mean([r for j, r in returns.items()
+                                                      if j != config.member]))  # fmt: skip
+                if config.select == "every":
+                    row["all_return"] = float(np.mean(list(returns.values())))
+            if config.field_fillings and materials:
+                seed = config.seed + 104_729 + len(evals)
+                field = evaluate_in_field(ctrl, config, materials, seed, config.w1)
+                row |= {f"field_{k}": v for k, v in field.items()}
+            evals.append(row)
+            if getattr(ppo, "_logger", None) is not None:  # none before learn (the start's eval)
+                for k, v in row.items():
+                    ppo.logger.record(f"eval/{k}", v)
+            save(last_dir, True, row)
+            if row.get(best_key, -np.inf) > best_reward:
+                best_reward = row[best_key]
+                save(best_dir, False, row)
+            savedmodel.write_text_atomic(out / "curves.csv", savedmodel.csv_text(curves))
+            savedmodel.write_text_atomic(out / "eval.csv", savedmodel.csv_text(evals))
+            plot_fig13(curves, evals, out / "fig13.png")
+            spent = time.perf_counter() - t0
+            timer.eval += spent
+            timer._mark += spent  # not part of the rollout it interrupted
+            return row
 
     bar = tqdm(total=config.episodes, initial=min(done_eps, config.episodes), unit="episode",
                desc="train-agent", disable=not progress)  # fmt: skip
