@@ -15,8 +15,10 @@ then compare them:
 
 Per setting, over its seeds: the training episodes' reward and loading time (`curves.csv`, a
 moving mean over `--window` episodes, then the mean of the seeds), each evaluation's dream and
-field reward (`eval.csv`), and the wall time (`timing.json`). The figure draws the curves
-and the evaluations; the table prints the last window's means and the last evaluation.
+field reward (`eval.csv`), the wall time (`timing.json`) and the plateau: the first episode
+whose moving mean, over a whole window, reaches 95 % of the last window's, and about when
+(the wall time in proportion to the agent steps). The figure draws the curves and the
+evaluations; the table prints the last window's means and the last evaluation.
 """
 
 from __future__ import annotations
@@ -29,6 +31,9 @@ from pathlib import Path
 import numpy as np
 
 from dreamfill.savedmodel import write_text_atomic
+
+PLATEAU = 0.95
+"""Share of the final moving-mean reward that counts as the plateau."""
 
 
 def read_csv(path: Path) -> dict[str, np.ndarray]:
@@ -65,6 +70,13 @@ def summarise(dirs: list[Path], window: int) -> dict:
     time = np.mean([moving_mean(c["loading_time"][:n], window) for c in curves], axis=0)
     m = min(len(e["episodes"]) for e in evals)
     timing = [json.loads((d / "timing.json").read_text()) for d in dirs]
+    # The plateau: the first episode whose moving mean (over a whole window) reaches PLATEAU
+    # of the last window's,
+    # and about when (the run's wall time in proportion to its agent steps by then).
+    full = min(window, n) - 1  # the first episode with a whole window behind it
+    first = full + int(np.argmax(reward[full:] >= PLATEAU * reward[-1]))
+    steps = np.mean([c["timesteps"][first] / c["timesteps"][n - 1] for c in curves])
+    wall = float(np.mean([t.get("wall_s", np.nan) for t in timing]))
     return {
         "runs": [str(d) for d in dirs],
         "episodes": int(n),
@@ -75,7 +87,9 @@ def summarise(dirs: list[Path], window: int) -> dict:
         "eval_field": np.mean([e["field_reward"][:m] for e in evals], axis=0),
         "eval_dream_each": [float(e["dream_reward"][m - 1]) for e in evals],
         "eval_field_each": [float(e["field_reward"][m - 1]) for e in evals],
-        "wall_s": float(np.mean([t.get("wall_s", np.nan) for t in timing])),
+        "wall_s": wall,
+        "plateau_episode": first + 1,
+        "plateau_s": float(steps * wall),
     }
 
 
@@ -116,11 +130,13 @@ def main() -> None:
     plt.close(fig)
 
     print(f"{'setting':<16}{'seeds':>6}{'reward, last window':>21}{'loading time':>14}"
-          f"{'last eval dream':>17}{'field':>8}{'wall [s]':>10}")  # fmt: skip
+          f"{'last eval dream':>17}{'field':>8}{'wall [s]':>10}"
+          f"{'plateau: episode, s':>21}")  # fmt: skip
     for label, r in results.items():
         print(f"{label:<16}{len(r['runs']):>6}{r['reward'][-1]:>21.3f}"
               f"{r['loading_time'][-1]:>14.2f}{r['eval_dream'][-1]:>17.3f}"
-              f"{r['eval_field'][-1]:>8.3f}{r['wall_s']:>10.0f}")  # fmt: skip
+              f"{r['eval_field'][-1]:>8.3f}{r['wall_s']:>10.0f}"
+              f"{r['plateau_episode']:>14d}{r['plateau_s']:>7.0f}")  # fmt: skip
     print(f"wrote {args.out}")
     if args.json is not None:
         out = {label: {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}
