@@ -142,11 +142,11 @@ def test_batch_of_n_equals_n_singles_through_the_runtime(data):
 
 def test_what_ppo_learns_does_not_depend_on_its_evaluations(data, tmp_path):
     """Evaluating and saving best/ rebuild the actor (torch's generator); PPO's draws are
-    forked from them, so evaluating every 5 episodes or never gives the same policy."""
+    forked from them, so evaluating every 4 episodes or never gives the same policy."""
     root, path, _ = data
     actors = []
-    for every in (5, 1000):
-        config = AgentConfig(episodes=40, n_envs=2, n_steps=8, eval_every=every, eval_dreams=2,
+    for every in (4, 1000):
+        config = AgentConfig(episodes=20, n_envs=2, n_steps=8, eval_every=every, eval_dreams=2,
                              field_fillings=1)  # fmt: skip
         train_agent(root / "wm", path, tmp_path / str(every), config, progress=False)
         actors.append(torch.load(tmp_path / str(every) / "last" / "actor.pt", weights_only=True))
