@@ -127,6 +127,12 @@ def sensor_limited_floor(floor: np.ndarray, sensor: np.ndarray) -> np.ndarray:
     return np.sqrt(p + r)
 
 
+def dream_start(r) -> int:
+    """The recording's sample where a dream starts: after the priming, the first 10 % of its
+    loading samples (the first scored sample is the one after it)."""
+    return r.penetration_index + prime_length(r.exit_index - r.penetration_index + 1)
+
+
 class Setting(NamedTuple):
     """Who digs what: catalogue names."""
 
@@ -168,7 +174,7 @@ def free_running(records: list, snaps: dict[int, TwinField], twins: int) -> tupl
     sums, count = np.zeros((2, 6)), 0
     for i, snap in snaps.items():
         r = records[i]
-        k0 = r.penetration_index + prime_length(r.exit_index - r.penetration_index + 1)
+        k0 = dream_start(r)
         copies = []
         for j in range(twins):
             f = snap.twin(10_000 + i, j)
@@ -190,15 +196,13 @@ def free_running(records: list, snaps: dict[int, TwinField], twins: int) -> tupl
 
 
 class Replay:
-    """Replays one recording's loading commands from penetration (the last one held after)."""
+    """Replays one recording's loading commands from penetration (the last one held after).
+    Batched only: `simulate_cycles` drives it through `batch`, as the field's operators."""
 
     name = "replay"
 
     def __init__(self, commands: np.ndarray) -> None:
         self.commands = np.asarray(commands, dtype=np.float64).reshape(-1, 3)
-
-    def reset(self) -> None:
-        pass
 
     @classmethod
     def batch(cls, controllers: list[Replay]) -> ReplayBatch:
@@ -223,14 +227,6 @@ class ReplayBatch:
         return out
 
 
-def loading_span(r) -> tuple[int, int]:
-    """(first scored sample, end) of a recording: from the sample after the dream's priming
-    (the first 10 % of its loading samples) to the exit."""
-    return r.penetration_index + prime_length(r.exit_index - r.penetration_index + 1) + 1, (
-        r.exit_index
-    )
-
-
 def other_piles(records: list, n_piles: int, seed: int, spread: np.ndarray, at: Setting) -> dict:
     """The other-pile floor (see the module doc): squared errors [3, 6] summed (one pile at
     random, the one nearest in the priming, the mean of the NEAREST nearest) and the count."""
@@ -243,7 +239,7 @@ def other_piles(records: list, n_piles: int, seed: int, spread: np.ndarray, at: 
     sums, count = np.zeros((3, 6)), 0
     for a, i in enumerate(done):
         r = records[i]
-        start, end = loading_span(r)
+        start, end = dream_start(r) + 1, r.exit_index
         prime = slice(r.penetration_index, start)
         lag = start - r.penetration_index  # loading samples before the first scored one
         runs = cands[a * n_piles : (a + 1) * n_piles]
@@ -322,8 +318,7 @@ def main() -> None:
     snap_at: dict[int, list[int]] = {}
     for i, r in enumerate(records):
         if r.exit_index > r.penetration_index:
-            k0 = r.penetration_index + prime_length(r.exit_index - r.penetration_index + 1)
-            snap_at.setdefault(k0, []).append(i)
+            snap_at.setdefault(dream_start(r), []).append(i)
     again, field2 = run_cycles(args.fills, args.seed, args.twins, False, snap_at, at)
     if not all(np.array_equal(a.obs, b.obs) for a, b in zip(records, again, strict=True)):
         raise RuntimeError("the field did not repeat its cycles with the same seeds")

@@ -36,14 +36,34 @@ PLATEAU = 0.95
 """Share of the final moving-mean reward that counts as the plateau."""
 
 
-def read_csv(path: Path) -> dict[str, np.ndarray]:
-    """A CSV of numbers as columns, or a clear exit naming the file."""
+CURVES = ("episode", "timesteps", "reward", "loading_time")
+"""The columns of `curves.csv` read here."""
+EVALS = ("episodes", "dream_reward", "field_reward")
+"""The columns of `eval.csv` read here."""
+
+
+def read_csv(path: Path, need: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """A train-agent CSV of numbers as columns, or a clear exit naming the file and what is
+    missing."""
     try:
         with open(path, newline="") as f:
             rows = list(csv.DictReader(f))
-        return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
-    except (OSError, ValueError, IndexError, KeyError) as err:
+        table = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+    except (OSError, ValueError, IndexError, KeyError, TypeError) as err:
         raise SystemExit(f"{path}: cannot read it as a train-agent CSV ({err})") from err
+    missing = [k for k in need if k not in table]
+    if missing:
+        raise SystemExit(f"{path}: no column {missing[0]!r}; expected the columns {list(need)}")
+    return table
+
+
+def wall_time(path: Path) -> float:
+    """`timing.json`'s wall_s, or a clear exit naming the file."""
+    try:
+        return float(json.loads(path.read_text())["wall_s"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        msg = f"{path}: expected train-agent's timing.json with 'wall_s' ({err})"
+        raise SystemExit(msg) from err
 
 
 def moving_mean(x: np.ndarray, window: int) -> np.ndarray:
@@ -63,20 +83,24 @@ def setting(spec: str) -> tuple[str, list[Path]]:
 
 def summarise(dirs: list[Path], window: int) -> dict:
     """Curves and figures of one setting's runs (seeds), cut to the shortest run."""
-    curves = [read_csv(d / "curves.csv") for d in dirs]
-    evals = [read_csv(d / "eval.csv") for d in dirs]
+    curves = [read_csv(d / "curves.csv", CURVES) for d in dirs]
+    evals = [read_csv(d / "eval.csv", EVALS) for d in dirs]
     n = min(len(c["episode"]) for c in curves)
     reward = np.mean([moving_mean(c["reward"][:n], window) for c in curves], axis=0)
     time = np.mean([moving_mean(c["loading_time"][:n], window) for c in curves], axis=0)
     m = min(len(e["episodes"]) for e in evals)
-    timing = [json.loads((d / "timing.json").read_text()) for d in dirs]
+    for d, e in zip(dirs, evals, strict=True):
+        if not np.array_equal(e["episodes"][:m], evals[0]["episodes"][:m]):
+            raise SystemExit(
+                f"{d / 'eval.csv'}: evaluated at other episodes than {dirs[0] / 'eval.csv'}; "
+                "expected the same --eval-every for every run of a setting"
+            )
     # The plateau: the first episode whose moving mean (over a whole window) reaches PLATEAU
-    # of the last window's,
-    # and about when (the run's wall time in proportion to its agent steps by then).
+    # of the last window's, and about when (the wall time in proportion to the agent steps).
     full = min(window, n) - 1  # the first episode with a whole window behind it
     first = full + int(np.argmax(reward[full:] >= PLATEAU * reward[-1]))
     steps = np.mean([c["timesteps"][first] / c["timesteps"][n - 1] for c in curves])
-    wall = float(np.mean([t.get("wall_s", np.nan) for t in timing]))
+    wall = float(np.mean([wall_time(d / "timing.json") for d in dirs]))
     return {
         "runs": [str(d) for d in dirs],
         "episodes": int(n),

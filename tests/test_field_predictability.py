@@ -38,5 +38,5 @@ def test_other_piles_floor_is_finite_and_positive():
     assert out["fillings"] == 2 and out["count"] > 0
     assert np.isfinite(out["sums"]).all() and (out["sums"] > 0).all()
     # scored from the dream's start to the exit, no further
-    spans = [np.subtract(*fp.loading_span(r)[::-1]) for r in records]
+    spans = [r.exit_index - (fp.dream_start(r) + 1) for r in records]
     assert out["count"] <= sum(spans), (out["count"], spans)

@@ -210,3 +210,17 @@ def test_label_config_from_toml(tmp_path):
     (tmp_path / "c.toml").write_text('min_mass = "lots"\n')
     with pytest.raises(ConfigError, match=r"field 'min_mass' is 'lots'; expected a finite number$"):
         LabelConfig.from_toml(tmp_path / "c.toml")
+
+
+def test_a_run_that_finds_nothing_leaves_the_output_and_no_temporary_file(tmp_path):
+    from dreamfill.errors import LogError
+
+    df, _ = synth_log(n_cycles=3, retry_every=0, unweighed=(0, 1, 2))
+    log = write_log(df, tmp_path / "l.parquet")
+    out = tmp_path / "out" / "fills.parquet"
+    out.parent.mkdir()
+    out.write_bytes(b"written before")
+    with pytest.raises(LogError, match="no bucket fillings found"):
+        label_logs([log], out, overwrite=True, progress=False)
+    assert out.read_bytes() == b"written before"
+    assert sorted(p.name for p in out.parent.iterdir()) == ["fills.parquet"]

@@ -442,8 +442,8 @@ def label_logs(
     stats = LabelStats()
     writer: pq.ParquetWriter | None = None
     all_events: list[pl.DataFrame] = []
-    try:
-        with atomic_file(out) as tmp:
+    with atomic_file(out) as tmp:  # removed, and `out` left as it was, if anything fails
+        try:
             for path in tqdm(paths, desc="label", unit="log", disable=not progress):
                 for events, fills in label_log(path, config, piles, stats.fillings, stats):
                     table = validate_fills(fills, out).to_arrow()
@@ -453,15 +453,12 @@ def label_logs(
                     all_events.append(events)
             if writer is None:
                 raise LogError(f"no bucket fillings found in {len(paths)} log(s); nothing written")
-            writer.close()
-            writer = None
-            if events_out:
-                with atomic_file(events_out) as ev_tmp:
-                    pl.concat(all_events).write_parquet(ev_tmp)
-    finally:
-        if writer is not None:
-            writer.close()
-        tmp.unlink(missing_ok=True)
+        finally:
+            if writer is not None:
+                writer.close()
+        if events_out:
+            with atomic_file(events_out) as ev_tmp:
+                pl.concat(all_events).write_parquet(ev_tmp)
     return stats
 
 
