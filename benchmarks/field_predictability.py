@@ -51,7 +51,7 @@ import dreamfill.field.cycle as cycle
 from dreamfill.errors import ConfigError
 from dreamfill.field.machines import MACHINES
 from dreamfill.field.materials import MATERIALS
-from dreamfill.field.operators import make_controller
+from dreamfill.field.operators import Replay, make_controller
 from dreamfill.field.pile import make_piles
 from dreamfill.field.sim import GRAIN_TAU, LOADING, SENSOR_REL, SENSOR_STD, Field
 from dreamfill.savedmodel import write_text_atomic
@@ -195,44 +195,13 @@ def free_running(records: list, snaps: dict[int, TwinField], twins: int) -> tupl
     return sums, count
 
 
-class Replay:
-    """Replays one recording's loading commands from penetration (the last one held after).
-    Batched only: `simulate_cycles` drives it through `batch`, as the field's operators."""
-
-    name = "replay"
-
-    def __init__(self, commands: np.ndarray) -> None:
-        self.commands = np.asarray(commands, dtype=np.float64).reshape(-1, 3)
-
-    @classmethod
-    def batch(cls, controllers: list[Replay]) -> ReplayBatch:
-        return ReplayBatch([c.commands for c in controllers])
-
-    _make_many = batch
-
-
-class ReplayBatch:
-    """The batched form of `Replay`: each machine's loading sample counter."""
-
-    def __init__(self, commands: list[np.ndarray]) -> None:
-        longest = max(len(c) for c in commands)
-        self.cmds = np.stack([np.concatenate([c, np.repeat(c[-1:], longest - len(c), 0)])
-                              for c in commands])  # fmt: skip
-        self.k = np.zeros(len(commands), dtype=np.int64)
-
-    def act(self, obs: np.ndarray, active: np.ndarray, view: np.ndarray | None) -> np.ndarray:
-        rows = np.arange(len(self.k))
-        out = self.cmds[rows, np.minimum(self.k, self.cmds.shape[1] - 1)]
-        self.k += active
-        return out
-
-
 def other_piles(records: list, n_piles: int, seed: int, spread: np.ndarray, at: Setting) -> dict:
     """The other-pile floor (see the module doc): squared errors [3, 6] summed (one pile at
     random, the one nearest in the priming, the mean of the NEAREST nearest) and the count."""
     done = [i for i, r in enumerate(records) if r.exit_index > r.penetration_index + 1]
-    ctrls = [Replay(records[i].act[records[i].penetration_index : records[i].exit_index])
-             for i in done for _ in range(n_piles)]  # fmt: skip
+    replay = Replay([records[i].act[records[i].penetration_index : records[i].exit_index]
+                     for i in done for _ in range(n_piles)])  # fmt: skip
+    ctrls = [replay] * len(replay.table)
     ss = np.random.SeedSequence([seed, 0xF2])
     piles = make_piles([at.material] * len(ctrls), seed=ss.spawn(1)[0])
     cands, _ = cycle.simulate_cycles(MACHINES[at.machine], piles, ctrls, seed=ss.spawn(1)[0])

@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from dreamfill.agents.fieldrun import run_fillings
-from dreamfill.agents.scripted import ScriptedController
 from dreamfill.agents.wm import load_wm_controller
 from dreamfill.experiments.fieldtest import pile_states, summarize
 from dreamfill.experiments.presets import TEST_MATERIAL
 from dreamfill.experiments.report import checks
+from dreamfill.field import make_controller
 from dreamfill.field.optimum import resolve_machine, resolve_material
 from dreamfill.savedmodel import write_json_atomic
 
@@ -79,7 +79,7 @@ def main() -> None:
     p.add_argument("--json", type=Path)
     args = p.parse_args()
     material, machine = resolve_material(TEST_MATERIAL), resolve_machine("L576")
-    states = pile_states(material, machine, 10, ScriptedController("op-a", 0), 0)
+    states = pile_states(material, machine, 10, make_controller("op-a", 0), 0)
     out = {}
     for run in args.runs:
         rows = restarts_on_test_pile(run, states, machine)

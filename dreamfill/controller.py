@@ -138,9 +138,12 @@ def reset_rows(controller: Controller, carry: Carry, mask: np.ndarray) -> Carry:
     if not mask.any():
         return carry
     index = np.flatnonzero(mask)
-    return tree_map(
-        lambda new, old: _put_rows(index, new, old), controller.initial(len(index)), carry
-    )
+    return put_rows(carry, index, controller.initial(len(index)))
+
+
+def put_rows(carry: Carry, index: np.ndarray, new: Carry) -> Carry:
+    """A copy of `carry` with rows `index` set to the rows of `new` (in that order)."""
+    return tree_map(lambda n, o: _put_rows(index, n, o), new, carry)
 
 
 def take_rows(carry: Carry, index: Any) -> Carry:

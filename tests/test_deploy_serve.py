@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 import torch
 
-from dreamfill.agents.scripted import ScriptedController
 from dreamfill.deploy.controllers import load_controller
 from dreamfill.deploy.dbc import OPERATOR_ID, STATUS_ID, Codec
 from dreamfill.deploy.export import OnnxController, export_tick
@@ -24,6 +23,7 @@ from dreamfill.deploy.node import TIMEOUT, Fault, Mode
 from dreamfill.deploy.serve import serve
 from dreamfill.deploy.ticks import tick_module
 from dreamfill.errors import UserError
+from dreamfill.field import make_controller
 from dreamfill.logs.log import read_log
 from dreamfill.signals import OBS_HIGH, OBS_LOW
 from tests.test_deploy_export import baseline
@@ -70,9 +70,9 @@ def _node(controller, **kw):
 
 
 def test_lockstep_hil_is_the_direct_run_through_the_coding():
-    ctrl = ScriptedController("op-a", seed=2)
+    ctrl = make_controller("op-a", seed=2)
     hil = hil_threads(ctrl, fillings=1, seed=5)
-    coded = direct_run(ScriptedController("op-a", seed=2), fillings=1, seed=5, codec=CODEC)
+    coded = direct_run(make_controller("op-a", seed=2), fillings=1, seed=5, codec=CODEC)
     (h,), (c,) = hil.fillings, coded
     assert h == c  # bit for bit: the bus only adds the DBC's coding (the 1 % check against
     assert h.mass_weighed > 5000 and h.loading_time > 3  # the plain run: the CLI test)
@@ -82,7 +82,7 @@ def test_lockstep_hil_is_the_direct_run_through_the_coding():
 def test_two_processes_over_loopback_and_the_log(tmp_path):
     log = tmp_path / "node.parquet"
     hil = hil_processes("op-b", fillings=1, seed=7, log=log)
-    (d,) = direct_run(ScriptedController("op-b", seed=7), fillings=1, seed=7, codec=CODEC)
+    (d,) = direct_run(make_controller("op-b", seed=7), fillings=1, seed=7, codec=CODEC)
     assert hil.fillings[0] == d
     assert hil.node_returncode == 0
     data = read_log(log).data

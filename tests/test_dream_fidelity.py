@@ -12,12 +12,12 @@ from dreamfill.dream.fidelity import (
     FAMILIES,
     PROGRAM_STEPS,
     CounterfactualConfig,
-    Replay,
     _operator_runs,
     compare,
     counterfactual,
     make_programs,
     mass_on_trajectories,
+    replay_commands,
     spearman,
 )
 from dreamfill.signals import ACT_HIGH, ACT_LOW
@@ -67,8 +67,7 @@ def test_programs_cover_the_families_within_the_command_ranges():
     assert (progs >= ACT_LOW).all() and (progs <= ACT_HIGH).all()
     assert np.allclose(progs[fam.index("aggressive")], [1.0, 1.0, 1.0])
     assert np.allclose(progs[fam.index("operator")], [0.1, 0.2, 0.3])
-    r = Replay(np.array([[9.0, 9.0, 9.0]] * 3), 3, progs[0], "x")
-    got = [r.act(None) for _ in range(3 + 16)]
+    got = replay_commands(np.array([[9.0, 9.0, 9.0]] * 3), 3, progs[0])
     assert np.array_equal(got[2], [9.0, 9.0, 9.0]) and np.array_equal(got[3], progs[0][0])
     assert np.array_equal(got[17], progs[0][0]) and np.array_equal(got[18], progs[0][1])
 

@@ -23,10 +23,11 @@ def test_operator_episode_reward_is_weighed_mass_over_w1():
     obs, _ = env.reset()
     assert obs[3] > 60.0  # reset ends at penetration: f_lift above the threshold
     op = make_controller("op-b", seed=0)
-    op.reset()
+    carry = op.initial(1)
     steps, done = 0, False
     while not done:
-        obs, reward, terminated, truncated, info = env.step(op.act(obs))
+        carry, action = op.act(carry, obs[None])
+        obs, reward, terminated, truncated, info = env.step(action[0])
         steps += 1
         done = terminated or truncated
     assert terminated and not truncated and info["success"]

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dreamfill.field import MACHINES, make_controller, make_piles, simulate_cycles
+from dreamfill.field import MACHINES, Replay, make_controller, make_piles, simulate_cycles
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "field_predictability.py"
 _SPEC = importlib.util.spec_from_file_location("field_predictability", _PATH)
@@ -21,9 +21,9 @@ def _record(seed: int = 3):
 
 def test_replayed_commands_on_the_same_pile_repeat_the_recording():
     records = _record()
-    replays = [fp.Replay(r.act[r.penetration_index : r.exit_index]) for r in records]
+    replay = Replay([r.act[r.penetration_index : r.exit_index] for r in records])
     again, _ = simulate_cycles(
-        MACHINES["L576"], make_piles(["gravel-0-64"] * 2, seed=3), replays, seed=3
+        MACHINES["L576"], make_piles(["gravel-0-64"] * 2, seed=3), [replay] * 2, seed=3
     )
     for r, a in zip(records, again, strict=True):
         assert a.penetration_index == r.penetration_index and a.exit_index == r.exit_index

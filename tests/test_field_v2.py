@@ -4,6 +4,7 @@ an honest exit and ground support (issue 9, FIELD.md "second version")."""
 import numpy as np
 import pytest
 
+from dreamfill.controller import concat_rows, put_rows, take_rows
 from dreamfill.errors import ConfigError
 from dreamfill.field import MACHINES, Field, Machine, make_controller, make_piles, simulate_cycles
 from dreamfill.field.physics import Geometry, converter, engine_torque_max
@@ -127,18 +128,17 @@ def test_the_exit_brakes_and_gains_little():
     ctrls = [make_controller(op, seed=i) for i, op in enumerate(["op-a", "op-c", "op-e"] * 2)]
     piles = make_piles(["gravel-0-64", "gravel-16-32", "sand-0-4"] * 2, seed=41)
     field = Field(L576, piles, seed=42)
-    from dreamfill.field.cycle import _batched
-
-    groups = _batched(ctrls)
+    carry = concat_rows([c.initial(1) for c in ctrls])  # the operators' rows, stacked
     at_exit = np.full(field.n, np.nan)
     x_exit = np.full(field.n, np.nan)
     x_max = np.full(field.n, -np.inf)
     u = np.zeros((field.n, 3))
     while not (field.phase == DONE).all():
-        loading = field.phase == LOADING
-        for idx, impl, _ in groups:
-            obs = field.obs[idx].astype(np.float64)
-            u[idx] = impl.act(obs, loading[idx], field.fill_view()[idx])
+        rows = np.flatnonzero(field.phase == LOADING)
+        if len(rows):
+            view = field.fill_view()[rows]
+            new, u[rows] = ctrls[0].act(take_rows(carry, rows), field.obs[rows], view=view)
+            carry = put_rows(carry, rows, new)
         field.step(u)
         new = (field.phase == EXIT) & np.isnan(at_exit)
         at_exit[new] = field.bucket_mass()[new]

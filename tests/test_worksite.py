@@ -196,7 +196,11 @@ def test_operators_hand_over_to_a_program_of_held_random_commands(tmp_path):
 
     def drive(**kw):
         ctrl = make_controller("op-b", seed=4, **kw)
-        return np.array([ctrl.act(o, view=0.3) for o in obs])
+        carry, out = ctrl.initial(1), []
+        for o in obs:
+            carry, a = ctrl.act(carry, o[None], view=np.array([0.3]))
+            out.append(a[0])
+        return np.array(out)
 
     plain, handed, again = drive(), drive(handover=0.6), drive(handover=0.6)
     k0 = round(0.6 / DT)

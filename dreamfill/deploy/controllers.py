@@ -7,7 +7,7 @@ from pathlib import Path
 
 from dreamfill.controller import Controller
 from dreamfill.errors import UserError
-from dreamfill.field import OPERATORS, REFERENCE_POLICIES
+from dreamfill.field import OPERATORS, REFERENCE_POLICIES, make_controller
 
 
 def load_controller(spec: str | Path, seed: int = 0) -> Controller:
@@ -22,9 +22,7 @@ def load_controller(spec: str | Path, seed: int = 0) -> Controller:
 
         return load_saved(path)
     if str(spec) in OPERATORS or str(spec) in REFERENCE_POLICIES:
-        from dreamfill.agents.scripted import ScriptedController
-
-        return ScriptedController(str(spec), seed)
+        return make_controller(str(spec), seed)
     raise UserError(
         f"--controller {spec!r}: no such file or directory; expected a controller directory, "
         f"an .onnx file from `dreamfill export`, or one of {[*OPERATORS, *REFERENCE_POLICIES]}"

@@ -4,9 +4,9 @@ On fresh piles of the validation material, an operator drives the first 10 % of 
 (the dream's priming share); then a command program takes over: a sequence of commands, each
 held for one agent step (225 ms). Every program runs from the same pile states twice:
 
-- in the field (the truth), through `simulate_cycles` with a per-machine controller that
-  replays the operator's recorded commands for the primed samples and then the program (same
-  seeds: the same approach, the same first samples, checked);
+- in the field (the truth), through `simulate_cycles` with the field's `Replay` controller,
+  which replays the operator's recorded commands for the primed samples and then the
+  program (same seeds: the same approach, the same first samples, checked);
 - in the dream, primed on those first samples (`Dreamer`, the dream's own code), driven by
   the same program.
 
@@ -19,7 +19,8 @@ reverse. The command response: the change of θ_tilt, θ_lift and v over 1 s aft
 steps from the operator's to a constant with one command at an extreme.
 
 Only the field's public API is used (`make_piles`, `concat_piles`, `simulate_cycles`,
-`make_controller`, `seed_sequences`, `MACHINES`), so the benchmark survives a field rewrite.
+`make_controller`, `Replay`, `seed_sequences`, `MACHINES`), so the benchmark survives a field
+rewrite.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from dreamfill.dataset import Normalizer
 from dreamfill.errors import ConfigError
 from dreamfill.field import (
     MACHINES,
+    Replay,
     concat_piles,
     make_controller,
     make_piles,
@@ -121,24 +123,10 @@ class CounterfactualConfig:
             raise ConfigError(f"counterfactual: unknown machine {self.machine!r}")
 
 
-class Replay:
-    """A field controller: the operator's recorded commands for the first `prime` loading
-    samples, then the program's, each held for ACTION_REPEAT samples."""
-
-    def __init__(self, recorded: np.ndarray, prime: int, program: np.ndarray, name: str) -> None:
-        self.recorded, self.prime, self.program, self.name = recorded, prime, program, name
-        self.k = 0
-
-    def reset(self) -> None:
-        self.k = 0
-
-    def act(self, obs: np.ndarray, view=None) -> np.ndarray:
-        k = self.k
-        self.k += 1
-        if k < self.prime:
-            return self.recorded[k]
-        j = min((k - self.prime) // ACTION_REPEAT, len(self.program) - 1)
-        return self.program[j]
+def replay_commands(recorded: np.ndarray, prime: int, program: np.ndarray) -> np.ndarray:
+    """Per loading sample, the operator's recorded commands for the first `prime` samples, then
+    the program's, each held for ACTION_REPEAT samples (what `Replay` sends)."""
+    return np.concatenate([recorded[:prime], np.repeat(program, ACTION_REPEAT, axis=0)])
 
 
 def make_programs(
@@ -229,14 +217,17 @@ def run_field(machine, piles, seeds, records, programs, progress: bool = True):
     sensor and granular noise, and the replay gap measures how far it moves the primed samples).
     """
     n_p, n_s = len(programs), len(records)
-    ctrls = []
+    sequences = []
     for p in range(n_p):
         for rec in records:
             load = _loading(rec)
             prime = prime_length(load.stop - load.start)
-            ctrls.append(Replay(rec.act[load][:prime].astype(np.float64), prime, programs[p], "cf"))
+            sequences.append(replay_commands(rec.act[load], prime, programs[p]))
+    replay = Replay(sequences, "cf")
     all_piles = concat_piles([piles] * n_p)
-    out, _ = simulate_cycles(machine, all_piles, ctrls, seed=list(seeds) * n_p, progress=progress)
+    out, _ = simulate_cycles(
+        machine, all_piles, [replay] * len(sequences), seed=list(seeds) * n_p, progress=progress
+    )
     filled = np.zeros((n_p, n_s), dtype=bool)
     mass, time = np.zeros((n_p, n_s)), np.zeros((n_p, n_s))
     response = np.zeros((n_p, n_s, len(RESPONSE_SIGNALS)))

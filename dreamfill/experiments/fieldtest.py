@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from dreamfill.errors import CheckpointError, ConfigError, UserError
-from dreamfill.field import OPERATORS, Machine, Material, concat_piles, make_piles
+from dreamfill.field import OPERATORS, Machine, Material, concat_piles, make_controller, make_piles
 from dreamfill.field.optimum import resolve_machine, resolve_material
 from dreamfill.savedmodel import csv_text, write_json_atomic, write_text_atomic
 from dreamfill.signals import ACTIONS, DT
@@ -55,14 +55,12 @@ class FieldTestConfig:
 def load_controllers(names: tuple[str, ...], models: Path | None, operator: str, seed: int):
     """{name: Controller}; a UserError names an unknown name or a missing model directory."""
     from dreamfill.agents import load_controller
-    from dreamfill.agents.scripted import ScriptedController
-
     if not names:
         raise UserError("--controllers: expected at least one controller name")
     out = {}
     for name in names:
         if name == OPERATOR or name in OPERATORS or name in SCRIPTED:
-            out[name] = ScriptedController(operator if name == OPERATOR else name, seed)
+            out[name] = make_controller(operator if name == OPERATOR else name, seed)
             continue
         if models is None:
             raise UserError(
@@ -130,14 +128,12 @@ def field_test(config: FieldTestConfig, models: Path | None, out: Path, progress
     from tqdm import tqdm
 
     from dreamfill.agents.fieldrun import run_fillings
-    from dreamfill.agents.scripted import ScriptedController
-
     if config.trials < 1:
         raise ConfigError(f"--trials {config.trials}: expected at least one trial")
     material = resolve_material(config.material)
     machine = resolve_machine(config.machine)
     ctrls = load_controllers(config.controllers, models, config.operator, config.seed)
-    digger = ScriptedController(config.operator, config.seed)
+    digger = make_controller(config.operator, config.seed)
     states = pile_states(material, machine, config.trials, digger, config.seed)
     results, rows, traces = {}, [], {}
     bar = tqdm(ctrls.items(), desc=f"field test {material.name}", unit="controller",

@@ -21,12 +21,14 @@ after the exit, ±1–2 %), `loading_time` [s], `outcome` ("filled", "stuck", "t
 `success`, `material`, `pile_id`, `controller`, `peak_f_lift`, `peak_f_tilt` [kN].
 
 Controllers: `OPERATORS` (name → OperatorParams; six experts over three strategies, `.site`
-says where they work), `make_controller(name, seed)` for an expert, "random" or "push-no-lift".
-Each has `reset()` and `act(obs, view=None) -> action`; its random stream is (seed, filling
-number), so reusing a controller for the next filling gives a different, reproducible one.
-In `simulate_cycles` the scripted operators also get `view`, how full the bucket looks (a
-human operator's eyes, not a sensor signal: the weight is never an observation); without it
-(e.g. in `FieldEnv`) they finish on boom angle or time only.
+says where they work), `make_controller(name, seed)` for an expert, "random" or "push-no-lift",
+and `Replay(commands)` for recorded command sequences. They are on the one controller
+interface (`dreamfill.controller`): `initial(n)` starts n fillings, `act(carry, obs) ->
+(carry, action)`. A filling's random stream is (seed, filling number), so reusing a controller
+for the next filling gives a different, reproducible one. `simulate_cycles` drives any
+controller of that interface; the scripted operators also get `view`, how full the bucket looks
+(a human operator's eyes, not a sensor signal: the weight is never an observation); without it
+(through the runtime, in `FieldEnv`) they finish on boom angle or time only.
 
 Seeds: `seed` is an int (machine i uses child i of SeedSequence(seed)) or one seed per machine;
 `seed_sequences(s, n)[i]` as a one-element list reproduces machine i of a batch exactly.
@@ -50,6 +52,7 @@ from dreamfill.field.operators import (
     Controller,
     Operator,
     OperatorParams,
+    Replay,
     make_controller,
 )
 from dreamfill.field.pile import PileBatch, concat_piles, make_piles, relax
@@ -80,6 +83,7 @@ __all__ = [
     "Operator",
     "OperatorParams",
     "PileBatch",
+    "Replay",
     "concat_piles",
     "make_controller",
     "make_piles",

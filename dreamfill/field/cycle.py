@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
+from dreamfill.controller import Controller, concat_rows, decides, put_rows, take_rows
 from dreamfill.cycle import APPROACH_MAX, EXIT_TIME, OUTCOMES
 from dreamfill.field.machines import Machine
 from dreamfill.field.materials import Material
@@ -63,26 +66,47 @@ class CycleRecord:
         return slice(self.penetration_index, self.exit_index)
 
 
-def _batched(controllers: Sequence[object]) -> list[tuple[np.ndarray, object, bool]]:
-    """Group controllers that have a batched form: (indices, impl, is_batched)."""
-    groups: dict[type, list[int]] = {}
+class _Group(NamedTuple):
+    """Machines whose controllers are stepped in one call."""
+
+    rows: np.ndarray
+    """The machines' indices."""
+    controller: Controller
+    """The controller that steps them (the first of its group)."""
+    view: bool
+    """Whether its `act` takes the bucket's look (`view`)."""
+
+
+def _groups(controllers: Sequence[Controller]) -> tuple[list[_Group], list]:
+    """One group per stackable class (`stackable`: the field's operators, `random`,
+    `push-no-lift`), else per controller object; and each group's fresh carry (one filling per
+    machine, started in machine order)."""
+    keys: dict[object, list[int]] = {}
     for i, c in enumerate(controllers):
-        groups.setdefault(type(c), []).append(i)
-    out = []
-    for cls, idx in groups.items():
-        if hasattr(cls, "batch") and hasattr(cls, "_make_many"):
-            out.append((np.array(idx), cls.batch([controllers[i] for i in idx]), True))
-        else:
-            for i in idx:
-                controllers[i].reset()
-                out.append((np.array([i]), controllers[i], False))
-    return out
+        if not (callable(getattr(c, "initial", None)) and callable(getattr(c, "act", None))):
+            raise TypeError(
+                f"controller {i} ({type(c).__name__}) is not a controller: expected "
+                "`initial(n) -> carry` and `act(carry, obs) -> (carry, action)`"
+            )
+        if getattr(c, "entry", None) is not None:
+            raise ValueError(
+                f"controller {i} ({getattr(c, 'name', type(c).__name__)}) has an entry "
+                "program; simulate_cycles plays none: drive it with agents.fieldrun.run_fillings"
+            )
+        keys.setdefault(type(c) if getattr(type(c), "stackable", False) else id(c), []).append(i)
+    groups, carries = [], []
+    for rows in keys.values():
+        first = controllers[rows[0]]
+        takes_view = "view" in inspect.signature(first.act).parameters
+        groups.append(_Group(np.array(rows), first, takes_view))
+        carries.append(concat_rows([controllers[i].initial(1) for i in rows]))
+    return groups, carries
 
 
 def simulate_cycles(
     machine: Machine,
     piles: PileBatch | Sequence[Material | str],
-    controllers: Sequence[object],
+    controllers: Sequence[Controller],
     seed: SeedLike,
     max_time: float = APPROACH_MAX + T_LOAD_MAX + EXIT_TIME,
     relax_after: bool = True,
@@ -91,9 +115,14 @@ def simulate_cycles(
     """Run N full cycles in one batch: machine i digs pile i under controller i.
 
     `piles`: a PileBatch (state in: fillings continue on the piles as they are) or materials
-    (fresh piles drawn from `seed`). `controllers`: objects with `reset()` and
-    `act(obs) -> action`; families with a batched form (the operators, `random`,
-    `push-no-lift`) run as array operations. `seed`: an int or one seed per machine (the
+    (fresh piles drawn from `seed`). `controllers`: one per machine, on the one controller
+    interface (`dreamfill.controller`: `initial(n)`, `act(carry, obs) -> (carry, action)`,
+    the command held for `hold` ticks; no entry program). Each starts a filling for its
+    machine (`initial(1)`, in machine order; one controller may stand for several machines).
+    Machines whose controllers are of one `stackable` class (the operators, `random`,
+    `push-no-lift`) are stepped together in one call, and only while they load. A controller
+    whose `act` takes `view` gets how full the bucket looks, as a human operator sees it (the
+    field knows; no machine measures it). `seed`: an int or one seed per machine (the
     machine's noise stream; see `seed_sequences`). Returns the records and the piles after the
     fillings (state out: each lost exactly what entered its bucket, then relaxed to the angle of
     repose when `relax_after`).
@@ -104,7 +133,7 @@ def simulate_cycles(
     if len(controllers) != n:
         raise ValueError(f"{len(controllers)} controllers for {n} piles")
     field = Field(machine, piles, seed)
-    groups = _batched(controllers)
+    groups, carries = _groups(controllers)
     max_steps = int(round(max_time / DT))
     obs_log = np.zeros((max_steps + 1, n, 6), dtype=np.float32)
     act_log = np.zeros((max_steps + 1, n, 3), dtype=np.float32)
@@ -115,7 +144,8 @@ def simulate_cycles(
 
         steps = tqdm(steps, desc="field cycles", unit="step", leave=False)
     k = 0
-    u = np.zeros((n, 3))
+    u = np.zeros((n, 3), dtype=np.float32)
+    tick = np.zeros(n, dtype=np.int64)  # loading samples since penetration
     peak_power = np.zeros(n)
     min_speed = np.full(n, np.inf)
     for k in steps:
@@ -123,16 +153,30 @@ def simulate_cycles(
         if (phase == DONE).all():
             break
         loading = phase == LOADING
-        view = field.fill_view()  # what an operator sees of the bucket (not a sensor signal)
         if loading.any():
-            for idx, impl, batched in groups:
-                active = loading[idx]
-                if not active.any():
+            view = field.fill_view()  # what an operator sees of the bucket (not a sensor signal)
+            for j, g in enumerate(groups):
+                active = np.flatnonzero(loading[g.rows])
+                if not len(active):
                     continue
-                if batched:
-                    u[idx] = impl.act(obs[idx].astype(np.float64), active, view[idx])
-                else:
-                    u[idx[0]] = impl.act(obs[idx[0]])
+                rows = g.rows[active]
+                kw = {"view": view[rows]} if g.view else {}
+                new, action = g.controller.act(
+                    take_rows(carries[j], active), obs[rows].astype(np.float32), **kw
+                )
+                carries[j] = put_rows(carries[j], active, new)
+                action = np.asarray(action, dtype=np.float32)
+                name = getattr(g.controller, "name", type(g.controller).__name__)
+                if action.shape != (len(rows), 3):
+                    raise ValueError(
+                        f"controller {name!r} gave commands of shape {action.shape} for "
+                        f"{len(rows)} machines; expected [{len(rows)}, 3] (ACTIONS order)"
+                    )
+                if not np.isfinite(action).all():
+                    raise ValueError(f"controller {name!r} gave a non-finite command")
+                change = decides(tick[rows], 0, max(int(getattr(g.controller, "hold", 1)), 1))
+                u[rows[change]] = action[change]
+            tick[loading] += 1
         obs_log[k], phase_log[k] = obs, phase
         field.step(u)
         act_log[k] = field.last_cmd

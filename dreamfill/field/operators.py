@@ -1,11 +1,13 @@
-"""Controllers that drive the loading phase on the field: scripted expert operators, `random`
-and `push-no-lift`.
+"""Controllers that drive the loading phase on the field: scripted expert operators, `random`,
+`push-no-lift`, and `Replay` of recorded commands.
 
-Every controller has `reset()` (a new filling) and `act(observation) -> action` (one machine,
-signal units, OBSERVATIONS → ACTIONS order). For speed, a family of controllers also has a
-batched form (`batch(controllers)` → an object with `act(obs [N, 6], active [N], view [N])
--> [N, 3]`) that runs N of them as array operations; `simulate_cycles` uses it. A batch of N
-and N single controllers with the same seeds give the same commands.
+Each is on the one controller interface (`dreamfill.controller`): `initial(n)` starts n
+fillings, `act(carry, obs) -> (carry, action)` steps them as array operations (signal units,
+OBSERVATIONS → ACTIONS order), with everything a filling keeps — its reaction-delay history,
+its noise, its random generators — in the carry, which `act` never changes. The rows of many
+controllers of one class (different operators, different seeds) stack into one carry and step
+in one call, which is how `simulate_cycles` runs a worksite. A batch of n and n single
+machines with the same seeds give the same commands.
 
 The experts are parameter sets of three strategies seen in operators' data (Fig. 8):
 lift-and-crowd (lift more as the wheels slow, a light steady crowd), tilt pumping (tilt in
@@ -25,7 +27,8 @@ the bucket), when the boom is through the face (`finish_lift`) or at `finish_tim
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -194,10 +197,13 @@ OPERATORS: dict[str, OperatorParams] = {
 works at neither site and drives the validation set."""
 
 REFERENCE_POLICIES = ("random", "push-no-lift")
-
-
-def _seeds(seeds: Sequence[np.random.SeedSequence]) -> list[np.random.Generator]:
-    return [np.random.default_rng(s) for s in seeds]
+DELAY_MAX = 0.6
+"""Longest reaction delay [s] an operator may have (the carry keeps this much history)."""
+_HIST = int(round(DELAY_MAX / DT)) + 1
+_FILLING = ("throttle", "lift_base", "lift_delay", "finish_lift", "fill_target")
+_CONSTANT = ("lift_gain", "v_ref", "tilt_base", "pump_period", "pump_amp", "early_tilt",
+             "finish_time", "noise", "dig_tilt_max", "lift_ramp", "burst_slow",
+             "throttle_ease", "dither", "handover")  # fmt: skip
 
 
 def _substream(seed: np.random.SeedSequence, key: int) -> np.random.SeedSequence:
@@ -205,228 +211,280 @@ def _substream(seed: np.random.SeedSequence, key: int) -> np.random.SeedSequence
     return np.random.SeedSequence(seed.entropy, spawn_key=(*seed.spawn_key, key))
 
 
-class OperatorBatch:
-    """N scripted operators as arrays (the batched form)."""
+def _rngs(seeds: Sequence[np.random.SeedSequence | None]) -> np.ndarray:
+    """[n] object array of generators (None where no seed)."""
+    out = np.empty(len(seeds), dtype=object)
+    out[:] = [None if s is None else np.random.default_rng(s) for s in seeds]
+    return out
 
-    def __init__(
-        self, params: Sequence[OperatorParams], seeds: Sequence[np.random.SeedSequence]
-    ) -> None:
-        self.n = len(params)
-        self.params = list(params)
-        for p in params:
-            if p.strategy not in STRATEGIES:
-                raise ConfigError(
-                    f"operator {p.name!r}: strategy {p.strategy!r}; expected one of {STRATEGIES}"
-                )
-        rngs = _seeds(seeds)
-        arr = {k: np.array([getattr(p, k) for p in params]) for k in asdict(params[0])}
-        self.strategy = np.array([STRATEGIES.index(p.strategy) for p in params])
-        # a mistake per filling, drawn once from each operator's own stream
-        draws = np.array([[*r.uniform(size=2), r.standard_normal()] for r in rngs])
-        mistake = np.where(draws[:, 0] < arr["mistake_rate"], 1 + (draws[:, 1] * 3).astype(int), 0)
-        self.mistake = mistake
-        self.throttle = arr["throttle"] * np.where(mistake == 2, 0.6, 1.0)
-        self.lift_base = arr["lift_base"] * np.where(mistake == 1, 0.3, 1.0)
-        self.lift_delay = arr["lift_delay"] + np.where(mistake == 1, 1.5, 0.0)
-        self.finish_lift = arr["finish_lift"] + np.where(mistake == 3, 7.0, 0.0)
-        # misjudged fullness this filling (a late curl sees the bucket emptier than it is)
-        bias = (1.0 + arr["view_error"] * draws[:, 2]) * np.where(mistake == 3, 0.85, 1.0)
-        self.fill_target = arr["fill_target"] / bias
-        for k in ("lift_gain", "v_ref", "tilt_base", "pump_period", "pump_amp", "early_tilt",
-                  "finish_time", "noise", "dig_tilt_max", "lift_ramp", "burst_slow",
-                  "throttle_ease", "dither", "handover"):  # fmt: skip
-            setattr(self, k, arr[k].astype(np.float64))
-        self._dither_rngs = (
-            [np.random.default_rng(_substream(s, 0xD17)) for s in seeds]
-            if (self.dither > 0).any() else []
-        )  # fmt: skip
-        self._dither_on = np.zeros((self.n, 3), dtype=bool)
-        self._dither_u = np.zeros((self.n, 3))
-        self._program_rngs = (
-            [np.random.default_rng(_substream(s, 0xA9B)) for s in seeds]
-            if (self.handover > 0).any() else []
-        )  # fmt: skip
-        self._handover_k = np.rint(self.handover / DT).astype(int)
-        self._program_u = np.zeros((self.n, 3))
-        self._program_next = np.zeros(self.n, dtype=int)  # step of the program's next command
-        self.delay_steps = np.rint(arr["delay"] / DT).astype(int)
-        self._rngs = rngs
-        self._hist = np.zeros((self.n, int(self.delay_steps.max()) + 1, len(OBSERVATIONS) + 1))
-        self._k = np.zeros(self.n, dtype=int)  # steps acted since penetration
-        self._ou = np.zeros((self.n, 3))
-        self._finishing = np.zeros(self.n, dtype=bool)
-        self._early_done = np.zeros(self.n, dtype=bool)
-        self._burst_end = np.zeros(self.n)
-        self._lift_seen = np.zeros(self.n)
-        self._boom_rate = np.zeros(self.n)
-        self._block = np.zeros((self.n, 0, 3))
 
-    uses_view = True
+def _draw(rngs: np.ndarray, rows: np.ndarray, draw) -> tuple[np.ndarray, list]:
+    """`draw(generator)` for each row in `rows`, on copies: returns the new generator array
+    (the one passed in is left as it was, so a carry is never changed) and the draws."""
+    rngs = rngs.copy()
+    out = []
+    for i in rows:
+        g = np.random.Generator(type(rngs[i].bit_generator)())
+        g.bit_generator.state = rngs[i].bit_generator.state
+        out.append(draw(g))
+        rngs[i] = g
+    return rngs, out
 
-    def act(
-        self, obs: np.ndarray, active: np.ndarray | None = None, view: np.ndarray | None = None
-    ) -> np.ndarray:
-        """Commands [N, 3] for observations [N, 6]; only `active` rows advance their state.
 
-        `view` [N]: how full the operator sees each bucket (share of heaped × fill factor), as
-        a human operator does; None when the controller runs without a view of the bucket.
-        """
-        n = self.n
-        active = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
-        seen_fill = np.full(n, np.nan) if view is None else np.asarray(view, dtype=np.float64)
-        obs = np.concatenate([np.asarray(obs, dtype=np.float64), seen_fill[:, None]], axis=1)
-        k = self._k
-        first = active & (k == 0)
-        self._hist[first] = obs[first][:, None, :]  # before the first sample: what it sees now
-        depth = self._hist.shape[1]
-        self._hist[active, k[active] % depth] = obs[active]
-        seen = self._hist[np.arange(n), (k - self.delay_steps) % depth]
-        seen = np.where((k >= self.delay_steps)[:, None], seen, self._hist[np.arange(n), 0])
-        t = k * DT
-        v, tilt, lift, fill = seen[:, _V], seen[:, _TILT], seen[:, _LIFT], seen[:, -1]
+class OperatorCarry(NamedTuple):
+    """n scripted operators' fillings (rows), everything they keep between samples."""
 
-        slow = np.clip((self.v_ref - v) / self.v_ref, 0.0, 1.0)
-        # penetrate, then lift more and more as the bucket fills (and harder as the wheels bog)
-        lifting = t >= self.lift_delay
-        ramp = self.lift_ramp * np.maximum(t - self.lift_delay, 0.0)
-        u_lift = np.where(lifting, self.lift_base + ramp + self.lift_gain * slow, 0.0)
-        # curl in bursts: a bogging machine is freed by a quick crowd (BURST s at least)
-        start = active & lifting & (slow >= self.burst_slow) & (t >= self._burst_end)
-        self._burst_end = np.where(start, t + BURST, self._burst_end)
-        burst = t < self._burst_end
-        phase = np.mod(t, self.pump_period) < 0.5 * self.pump_period
-        pump = np.where(phase, self.pump_amp, -0.1)
-        self._early_done |= active & (tilt >= self.early_tilt)
-        early = np.where(self._early_done, 0.3 * self.tilt_base * (0.5 + slow), 0.5)
-        crowd = self.tilt_base * (0.5 + slow)
-        u_tilt = np.select([self.strategy == 0, self.strategy == 1], [crowd, pump], early)
-        u_tilt = np.where(burst & (self.strategy != 1), np.maximum(u_tilt, self.pump_amp), u_tilt)
-        # hold the bucket below the exit angle while digging: curl only once through the face
-        u_tilt = np.minimum(u_tilt, 0.05 * (self.dig_tilt_max - tilt))
-        # the boom's rate as the operator sees it (smoothed over RATE_TAU)
-        rate = np.where(k > 0, (lift - self._lift_seen) / DT, 0.0)
-        b = DT / RATE_TAU
-        self._boom_rate = np.where(active, (1 - b) * self._boom_rate + b * rate, self._boom_rate)
-        self._lift_seen = np.where(active, lift, self._lift_seen)
-        # ease the throttle when the boom lags the lift command while the wheels stop: the
-        # engine then gives the pumps the power the stalled converter would burn
-        lag = np.clip(1.0 - self._boom_rate / (LIFT_EXPECT * np.maximum(u_lift, 0.05)), 0, 1)
-        throttle = self.throttle * (1.0 - self.throttle_ease * slow * lag * lifting)
-        full = np.nan_to_num(fill, nan=0.0) >= self.fill_target
-        done = full | (lift >= self.finish_lift) | (t >= self.finish_time)
-        self._finishing |= active & done
-        fin = self._finishing
-        cmd = np.stack(
-            [
-                np.where(fin, 1.0, u_tilt),
-                np.where(fin, 0.4, u_lift),
-                np.where(fin, 0.3, throttle),
-            ],
-            axis=1,
+    strategy: np.ndarray
+    """[n] int index into STRATEGIES."""
+    delay_steps: np.ndarray
+    """[n] int reaction delay in samples."""
+    filling: np.ndarray
+    """[n, len(_FILLING)] this filling's throttle, lift_base, lift_delay, finish_lift and
+    fill_target (the operator's, with this filling's mistake and misjudgement folded in)."""
+    constant: np.ndarray
+    """[n, len(_CONSTANT)] the operator's other parameters."""
+    k: np.ndarray
+    """[n] int loading samples acted on since penetration."""
+    hist: np.ndarray
+    """[n, _HIST, 7] ring of the last samples seen (six signals and the bucket's look)."""
+    ou: np.ndarray
+    """[n, 3] Ornstein-Uhlenbeck command noise."""
+    block: np.ndarray
+    """[n, _NOISE_BLOCK, 3] the noise's standard normal draws for the current block."""
+    finishing: np.ndarray
+    """[n] bool: curling back to exit."""
+    early_done: np.ndarray
+    """[n] bool: the early tilt is reached (strategy `early-tilt`)."""
+    burst_end: np.ndarray
+    """[n] time [s] the current curl burst ends."""
+    lift_seen: np.ndarray
+    """[n] boom angle [deg] at the last sample."""
+    boom_rate: np.ndarray
+    """[n] boom rate [deg/s] as the operator judges it."""
+    dither_on: np.ndarray
+    """[n, 3] bool: the command is dithered this agent step."""
+    dither_u: np.ndarray
+    """[n, 3] the dithered command."""
+    program_u: np.ndarray
+    """[n, 3] the handed-over program's command."""
+    program_next: np.ndarray
+    """[n] int sample of the program's next command."""
+    rng: np.ndarray
+    """[n] object: each filling's generator (mistake, noise)."""
+    dither_rng: np.ndarray
+    """[n] object: its dither stream (None without dither)."""
+    program_rng: np.ndarray
+    """[n] object: its program stream (None without a handover)."""
+
+
+def operator_initial(
+    params: Sequence[OperatorParams], seeds: Sequence[np.random.SeedSequence]
+) -> OperatorCarry:
+    """Fresh fillings of the operators `params`, filling i from stream `seeds[i]`."""
+    n = len(params)
+    for p in params:
+        if p.strategy not in STRATEGIES:
+            raise ConfigError(
+                f"operator {p.name!r}: strategy {p.strategy!r}; expected one of {STRATEGIES}"
+            )
+        if not 0.0 <= p.delay <= DELAY_MAX:
+            raise ConfigError(f"operator {p.name!r}: delay {p.delay} s; expected 0-{DELAY_MAX}")
+    rng = _rngs(seeds)
+    arr = {k: np.array([getattr(p, k) for p in params], dtype=np.float64) for k in
+           (*_FILLING, *_CONSTANT, "mistake_rate", "view_error", "delay")}  # fmt: skip
+    # a mistake per filling, drawn once from each operator's own stream
+    draws = np.array([[*r.uniform(size=2), r.standard_normal()] for r in rng]).reshape(n, 3)
+    mistake = np.where(draws[:, 0] < arr["mistake_rate"], 1 + (draws[:, 1] * 3).astype(int), 0)
+    # misjudged fullness this filling (a late curl sees the bucket emptier than it is)
+    bias = (1.0 + arr["view_error"] * draws[:, 2]) * np.where(mistake == 3, 0.85, 1.0)
+    filling = np.stack(
+        [
+            arr["throttle"] * np.where(mistake == 2, 0.6, 1.0),
+            arr["lift_base"] * np.where(mistake == 1, 0.3, 1.0),
+            arr["lift_delay"] + np.where(mistake == 1, 1.5, 0.0),
+            arr["finish_lift"] + np.where(mistake == 3, 7.0, 0.0),
+            arr["fill_target"] / bias,
+        ],
+        axis=1,
+    ).reshape(n, len(_FILLING))
+    dither, handover = arr["dither"], arr["handover"]
+    zeros3, zeros = np.zeros((n, 3)), np.zeros(n)
+    return OperatorCarry(
+        strategy=np.array([STRATEGIES.index(p.strategy) for p in params], dtype=np.int64),
+        delay_steps=np.rint(arr["delay"] / DT).astype(np.int64),
+        filling=filling,
+        constant=np.stack([arr[k] for k in _CONSTANT], axis=1).reshape(n, len(_CONSTANT)),
+        k=np.zeros(n, dtype=np.int64),
+        hist=np.zeros((n, _HIST, len(OBSERVATIONS) + 1)),
+        ou=zeros3,
+        block=np.zeros((n, _NOISE_BLOCK, 3)),
+        finishing=np.zeros(n, dtype=bool),
+        early_done=np.zeros(n, dtype=bool),
+        burst_end=zeros,
+        lift_seen=zeros,
+        boom_rate=zeros,
+        dither_on=np.zeros((n, 3), dtype=bool),
+        dither_u=zeros3,
+        program_u=zeros3,
+        program_next=np.zeros(n, dtype=np.int64),
+        rng=rng,
+        dither_rng=_rngs([_substream(s, 0xD17) if d > 0 else None
+                          for s, d in zip(seeds, dither, strict=True)]),
+        program_rng=_rngs([_substream(s, 0xA9B) if h > 0 else None
+                           for s, h in zip(seeds, handover, strict=True)]),
+    )  # fmt: skip
+
+
+def operator_act(
+    c: OperatorCarry, obs: np.ndarray, view: np.ndarray | None = None
+) -> tuple[OperatorCarry, np.ndarray]:
+    """One sample of n operators' fillings: the next carry and the commands [n, 3].
+
+    `view` [n]: how full the operator sees each bucket (share of heaped × fill factor), as a
+    human operator does (the field's own driver gives it); None without a view of the bucket.
+    The carry passed in is left as it was.
+    """
+    n = len(c.k)
+    rows = np.arange(n)
+    f = {name: c.filling[:, j] for j, name in enumerate(_FILLING)}
+    p = {name: c.constant[:, j] for j, name in enumerate(_CONSTANT)}
+    seen_fill = np.full(n, np.nan) if view is None else np.asarray(view, dtype=np.float64)
+    obs = np.concatenate([np.asarray(obs, dtype=np.float64), seen_fill[:, None]], axis=1)
+    k = c.k
+    hist = c.hist.copy()
+    first = k == 0
+    hist[first] = obs[first][:, None, :]  # before the first sample: what it sees now
+    hist[rows, k % _HIST] = obs
+    seen = hist[rows, (k - c.delay_steps) % _HIST]
+    seen = np.where((k >= c.delay_steps)[:, None], seen, hist[:, 0])
+    t = k * DT
+    v, tilt, lift, fill = seen[:, _V], seen[:, _TILT], seen[:, _LIFT], seen[:, -1]
+
+    slow = np.clip((p["v_ref"] - v) / p["v_ref"], 0.0, 1.0)
+    # penetrate, then lift more and more as the bucket fills (and harder as the wheels bog)
+    lifting = t >= f["lift_delay"]
+    ramp = p["lift_ramp"] * np.maximum(t - f["lift_delay"], 0.0)
+    u_lift = np.where(lifting, f["lift_base"] + ramp + p["lift_gain"] * slow, 0.0)
+    # curl in bursts: a bogging machine is freed by a quick crowd (BURST s at least)
+    start = lifting & (slow >= p["burst_slow"]) & (t >= c.burst_end)
+    burst_end = np.where(start, t + BURST, c.burst_end)
+    burst = t < burst_end
+    phase = np.mod(t, p["pump_period"]) < 0.5 * p["pump_period"]
+    pump = np.where(phase, p["pump_amp"], -0.1)
+    early_done = c.early_done | (tilt >= p["early_tilt"])
+    early = np.where(early_done, 0.3 * p["tilt_base"] * (0.5 + slow), 0.5)
+    crowd = p["tilt_base"] * (0.5 + slow)
+    u_tilt = np.select([c.strategy == 0, c.strategy == 1], [crowd, pump], early)
+    u_tilt = np.where(burst & (c.strategy != 1), np.maximum(u_tilt, p["pump_amp"]), u_tilt)
+    # hold the bucket below the exit angle while digging: curl only once through the face
+    u_tilt = np.minimum(u_tilt, 0.05 * (p["dig_tilt_max"] - tilt))
+    # the boom's rate as the operator sees it (smoothed over RATE_TAU)
+    rate = np.where(k > 0, (lift - c.lift_seen) / DT, 0.0)
+    b = DT / RATE_TAU
+    boom_rate = (1 - b) * c.boom_rate + b * rate
+    # ease the throttle when the boom lags the lift command while the wheels stop: the
+    # engine then gives the pumps the power the stalled converter would burn
+    lag = np.clip(1.0 - boom_rate / (LIFT_EXPECT * np.maximum(u_lift, 0.05)), 0, 1)
+    throttle = f["throttle"] * (1.0 - p["throttle_ease"] * slow * lag * lifting)
+    full = np.nan_to_num(fill, nan=0.0) >= f["fill_target"]
+    done = full | (lift >= f["finish_lift"]) | (t >= p["finish_time"])
+    fin = c.finishing | done
+    cmd = np.stack(
+        [
+            np.where(fin, 1.0, u_tilt),
+            np.where(fin, 0.4, u_lift),
+            np.where(fin, 0.3, throttle),
+        ],
+        axis=1,
+    )
+    # Ornstein-Uhlenbeck command noise (0.3 s), from each operator's own stream
+    block, rng = c.block, c.rng
+    refill = np.flatnonzero(k % _NOISE_BLOCK == 0)
+    if len(refill):
+        rng, draws = _draw(rng, refill, lambda g: g.standard_normal((_NOISE_BLOCK, 3)))
+        block = block.copy()
+        block[refill] = draws
+    a = np.exp(-DT / 0.3)
+    ou = a * c.ou + np.sqrt(1 - a * a) * block[rows, k % _NOISE_BLOCK]
+    cmd = cmd + p["noise"][:, None] * ou * np.array([1.0, 1.0, 0.5])
+    # dither: a uniform random command in place of the operator's, per agent step
+    dither_on, dither_u, dither_rng = c.dither_on, c.dither_u, c.dither_rng
+    new = np.flatnonzero((k % ACTION_REPEAT == 0) & (p["dither"] > 0))
+    if len(new):
+        dither_rng, draws = _draw(
+            dither_rng, new, lambda g: (g.random(3), g.uniform(ACT_LOW, ACT_HIGH))
         )
-        # Ornstein-Uhlenbeck command noise (0.3 s), from each operator's own stream
-        if self._block.shape[1] == 0 or (k[active] % _NOISE_BLOCK == 0).any():
-            self._refill(active)
-        a = np.exp(-DT / 0.3)
-        z = self._block[np.arange(n), k % _NOISE_BLOCK]
-        ou = a * self._ou + np.sqrt(1 - a * a) * z
-        self._ou = np.where(active[:, None], ou, self._ou)
-        cmd = cmd + self.noise[:, None] * self._ou * np.array([1.0, 1.0, 0.5])
-        if self._dither_rngs:
-            for i in np.flatnonzero(active & (k % ACTION_REPEAT == 0) & (self.dither > 0)):
-                rng = self._dither_rngs[i]
-                self._dither_on[i] = rng.random(3) < self.dither[i]
-                self._dither_u[i] = rng.uniform(ACT_LOW, ACT_HIGH)
-            cmd = np.where(self._dither_on, self._dither_u, cmd)
-        if self._program_rngs:
-            cmd = self._program(cmd, active, k)
-        self._k = np.where(active, k + 1, k)
-        return np.clip(cmd, ACT_LOW, ACT_HIGH).astype(np.float32)
-
-    def _program(self, cmd: np.ndarray, active: np.ndarray, k: np.ndarray) -> np.ndarray:
-        """The handed-over program's commands in place of `cmd` from each handover on."""
-        programmed = active & (self.handover > 0) & (k >= self._handover_k)
+        dither_on, dither_u = dither_on.copy(), dither_u.copy()
+        dither_on[new] = [d < p["dither"][i] for i, (d, _) in zip(new, draws, strict=True)]
+        dither_u[new] = [u for _, u in draws]
+    cmd = np.where(dither_on, dither_u, cmd)
+    # the handed-over program: random commands held for random spans from the handover on
+    programmed = (p["handover"] > 0) & (k >= np.rint(p["handover"] / DT))
+    program_u, program_next, program_rng = c.program_u, c.program_next, c.program_rng
+    new = np.flatnonzero(programmed & (k >= program_next))
+    if len(new):
         lo, hi = np.log(PROGRAM_HOLD[0]), np.log(PROGRAM_HOLD[1] + 1)
-        for i in np.flatnonzero(programmed & (k >= self._program_next)):
-            rng = self._program_rngs[i]
-            self._program_u[i] = rng.uniform(ACT_LOW, ACT_HIGH)
-            hold = min(int(np.exp(rng.uniform(lo, hi))), PROGRAM_HOLD[1])
-            self._program_next[i] = k[i] + hold * ACTION_REPEAT
-        return np.where(programmed[:, None], self._program_u, cmd)
-
-    def _refill(self, active: np.ndarray) -> None:
-        if self._block.shape[1] == 0:
-            self._block = np.zeros((self.n, _NOISE_BLOCK, 3))
-        for i in np.flatnonzero(active & (self._k % _NOISE_BLOCK == 0)):
-            self._block[i] = self._rngs[i].standard_normal((_NOISE_BLOCK, 3))
-
-
-class RandomBatch:
-    """Uniform random commands, each held for one agent step (225 ms)."""
-
-    def __init__(self, seeds: Sequence[np.random.SeedSequence], hold: int = ACTION_REPEAT):
-        self.n, self.hold = len(seeds), hold
-        self._rngs = _seeds(seeds)
-        self._k = np.zeros(self.n, dtype=int)
-        self._u = np.zeros((self.n, 3), dtype=np.float32)
-
-    def act(self, obs: np.ndarray, active: np.ndarray | None = None, view=None) -> np.ndarray:
-        active = np.ones(self.n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
-        for i in np.flatnonzero(active & (self._k % self.hold == 0)):
-            self._u[i] = self._rngs[i].uniform(ACT_LOW, ACT_HIGH)
-        self._k = np.where(active, self._k + 1, self._k)
-        return self._u.copy()
+        program_rng, draws = _draw(
+            program_rng, new, lambda g: (g.uniform(ACT_LOW, ACT_HIGH), g.uniform(lo, hi))
+        )
+        program_u, program_next = program_u.copy(), program_next.copy()
+        for i, (u, r) in zip(new, draws, strict=True):
+            program_u[i] = u
+            program_next[i] = k[i] + min(int(np.exp(r)), PROGRAM_HOLD[1]) * ACTION_REPEAT
+    cmd = np.where(programmed[:, None], program_u, cmd)
+    carry = c._replace(
+        k=k + 1, hist=hist, ou=ou, block=block, finishing=fin, early_done=early_done,
+        burst_end=burst_end, lift_seen=lift, boom_rate=boom_rate, dither_on=dither_on,
+        dither_u=dither_u, program_u=program_u, program_next=program_next, rng=rng,
+        dither_rng=dither_rng, program_rng=program_rng,
+    )  # fmt: skip
+    return carry, np.clip(cmd, ACT_LOW, ACT_HIGH).astype(np.float32)
 
 
-class PushNoLiftBatch:
-    """Full throttle, bucket flat: never lifts or tilts (until stuck)."""
-
-    def __init__(self, n: int) -> None:
-        self.n = n
-
-    def act(self, obs: np.ndarray, active: np.ndarray | None = None, view=None) -> np.ndarray:
-        return np.tile(np.array([0.0, 0.0, 1.0], dtype=np.float32), (self.n, 1))
+class RandomCarry(NamedTuple):
+    k: np.ndarray
+    """[n] int loading samples since penetration."""
+    u: np.ndarray
+    """[n, 3] float32 command being held."""
+    rng: np.ndarray
+    """[n] object: each filling's generator."""
 
 
 class Controller:
-    """One controller for one machine: `reset()` before a filling, `act(obs) -> action`.
+    """A field controller on the one controller interface (`dreamfill.controller`):
+    `initial(n)` gives n fresh fillings, `act(carry, obs, view=None) -> (carry, action)`.
 
-    Subclasses built on a batched form get `batch(controllers)`; any other object with
-    `reset()` and `act()` also works with `simulate_cycles` (one call per machine per sample).
+    Fresh fillings take the random streams (seed, 0), (seed, 1), … in the order this
+    controller starts them, so reusing a controller for the next filling gives a different,
+    reproducible one, and a batch of n starts the same fillings as n machines one by one.
+    `act` reads nothing of the controller itself (`stackable`): the field's driver stacks the
+    rows of many controllers of one class (different operators, different seeds) and steps
+    them in one call. `view` is how full the bucket looks (the field's own driver gives it,
+    a machine has no such sensor).
     """
 
     name: str = "controller"
+    hold = 1
+    """Ticks the runtime holds each command."""
+    entry = None
+    """No entry program: the controller acts from the penetration sample on."""
+    stackable = True
+    """Carries of controllers of this class may be stacked and stepped by any one of them."""
 
     def __init__(self, seed: int = 0) -> None:
         self.seed = int(seed)
-        self.episode = -1
-        self._impl = None
+        self.started = 0
+        """Fillings this controller has started (the next one's stream number)."""
 
-    def reset(self) -> None:
-        """Start a new filling; its random stream is (seed, filling number)."""
-        self.episode += 1
-        self._impl = self._make([self._seedseq()])
+    def _seedseqs(self, n: int) -> list[np.random.SeedSequence]:
+        first, self.started = self.started, self.started + n
+        return [np.random.SeedSequence([self.seed, first + i]) for i in range(n)]
 
-    def _seedseq(self) -> np.random.SeedSequence:
-        return np.random.SeedSequence([self.seed, self.episode])
-
-    def act(self, observation: np.ndarray, view: float | None = None) -> np.ndarray:
-        """Command [3] for one observation [6]; `view`: bucket fullness the operator sees."""
-        if self._impl is None:
-            self.reset()
-        obs = np.asarray(observation, dtype=np.float64).reshape(1, -1)
-        seen = None if view is None else np.array([view], dtype=np.float64)
-        return self._impl.act(obs, np.ones(1, dtype=bool), seen)[0]
-
-    def _make(self, seeds: list[np.random.SeedSequence]):
+    def initial(self, n: int):
         raise NotImplementedError
 
-    @classmethod
-    def batch(cls, controllers: Sequence[Controller]):
-        """One batched form for `controllers` (all of this class), each reset for a filling."""
-        for c in controllers:
-            c.reset()
-        return controllers[0]._make_many(controllers)
+    def act(self, carry, obs: np.ndarray, view: np.ndarray | None = None):
+        raise NotImplementedError
 
 
 class Operator(Controller):
@@ -437,11 +495,11 @@ class Operator(Controller):
         self.params = params
         self.name = params.name
 
-    def _make(self, seeds):
-        return OperatorBatch([self.params], seeds)
+    def initial(self, n: int) -> OperatorCarry:
+        return operator_initial([self.params] * n, self._seedseqs(n))
 
-    def _make_many(self, controllers):
-        return OperatorBatch([c.params for c in controllers], [c._seedseq() for c in controllers])
+    def act(self, carry: OperatorCarry, obs: np.ndarray, view: np.ndarray | None = None):
+        return operator_act(carry, obs, view)
 
 
 class RandomPolicy(Controller):
@@ -449,23 +507,75 @@ class RandomPolicy(Controller):
 
     name = "random"
 
-    def _make(self, seeds):
-        return RandomBatch(seeds)
+    def initial(self, n: int) -> RandomCarry:
+        return RandomCarry(
+            k=np.zeros(n, dtype=np.int64),
+            u=np.zeros((n, 3), dtype=np.float32),
+            rng=_rngs(self._seedseqs(n)),
+        )
 
-    def _make_many(self, controllers):
-        return RandomBatch([c._seedseq() for c in controllers])
+    def act(self, carry: RandomCarry, obs: np.ndarray, view: np.ndarray | None = None):
+        rng, u = carry.rng, carry.u
+        new = np.flatnonzero(carry.k % ACTION_REPEAT == 0)
+        if len(new):
+            rng, draws = _draw(rng, new, lambda g: g.uniform(ACT_LOW, ACT_HIGH))
+            u = u.copy()
+            u[new] = draws
+        return RandomCarry(carry.k + 1, u, rng), u.copy()
 
 
 class PushNoLift(Controller):
-    """The `push-no-lift` reference policy."""
+    """The `push-no-lift` reference policy: full throttle, bucket flat, never lifts or tilts
+    (until stuck)."""
 
     name = "push-no-lift"
 
-    def _make(self, seeds):
-        return PushNoLiftBatch(len(seeds))
+    def initial(self, n: int) -> np.ndarray:
+        self._seedseqs(n)
+        return np.zeros(n, dtype=np.int64)
 
-    def _make_many(self, controllers):
-        return PushNoLiftBatch(len(controllers))
+    def act(self, carry: np.ndarray, obs: np.ndarray, view: np.ndarray | None = None):
+        return carry + 1, np.tile(np.array([0.0, 0.0, 1.0], dtype=np.float32), (len(carry), 1))
+
+
+class ReplayCarry(NamedTuple):
+    row: np.ndarray
+    """[n] int: which of the controller's sequences each machine replays."""
+    k: np.ndarray
+    """[n] int loading samples since penetration."""
+
+
+class Replay(Controller):
+    """Recorded commands replayed: the controller's i-th filling sends `commands[i]` [n_i, 3]
+    (ACTIONS order), one per loading sample from penetration, and holds the last after its
+    end. One controller stands for all its machines (`simulate_cycles(…, [replay] * n, …)`)."""
+
+    name = "replay"
+    stackable = False
+
+    def __init__(self, commands: Sequence[np.ndarray], name: str = "replay") -> None:
+        super().__init__(0)
+        seqs = [np.asarray(c, dtype=np.float32).reshape(-1, 3) for c in commands]
+        if not seqs or min(len(c) for c in seqs) == 0:
+            raise ValueError("replay: expected one or more command sequences [n_i > 0, 3]")
+        longest = max(len(c) for c in seqs)
+        self.table = np.stack([np.concatenate([c, np.repeat(c[-1:], longest - len(c), 0)])
+                               for c in seqs])  # fmt: skip
+        self.name = name
+
+    def initial(self, n: int) -> ReplayCarry:
+        first = self.started
+        if first + n > len(self.table):
+            raise ValueError(
+                f"replay {self.name!r} holds {len(self.table)} sequences; fillings {first} to "
+                f"{first + n - 1} were asked for"
+            )
+        self.started += n
+        return ReplayCarry(np.arange(first, first + n), np.zeros(n, dtype=np.int64))
+
+    def act(self, carry: ReplayCarry, obs: np.ndarray) -> tuple[ReplayCarry, np.ndarray]:
+        out = self.table[carry.row, np.minimum(carry.k, self.table.shape[1] - 1)]
+        return carry._replace(k=carry.k + 1), out
 
 
 def make_controller(name: str, seed: int = 0, **overrides: float) -> Controller:

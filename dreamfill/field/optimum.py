@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from dreamfill.controller import concat_rows, put_rows, take_rows
 from dreamfill.cycle import APPROACH_MAX, EXIT_TIME, OUTCOMES, reward
 from dreamfill.errors import ConfigError
 from dreamfill.field.machines import MACHINES, Machine
@@ -265,13 +266,19 @@ def program_policy(ends: np.ndarray, cmds: np.ndarray) -> Policy:
 
 
 def operator_policy(names: Sequence[str], seeds: Sequence[int]) -> Policy:
-    """One scripted operator per row (its batched form), seeing the bucket as `simulate_cycles`
-    lets it."""
+    """One scripted operator per row, stepped together while loading and seeing the bucket,
+    as `simulate_cycles` drives them."""
     controllers = [make_controller(n, seed=int(s)) for n, s in zip(names, seeds, strict=True)]
-    impl = type(controllers[0]).batch(controllers)
+    carry = concat_rows([c.initial(1) for c in controllers])
 
     def act(obs, t_load, active, view):
-        return impl.act(obs, active, view)
+        nonlocal carry
+        rows = np.flatnonzero(active)
+        new, u = controllers[0].act(take_rows(carry, rows), obs[rows], view=view[rows])
+        carry = put_rows(carry, rows, new)
+        out = np.zeros((len(active), _N_ACT))
+        out[rows] = u
+        return out
 
     return act
 
