@@ -1,6 +1,8 @@
 """wm_controller: PPO in the dream end to end, reload, the same start in dream and field."""
 
 import json
+import subprocess
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -652,3 +654,22 @@ def test_judge_margin_is_the_paired_lead_and_its_standard_error():
     # a score over two judges is the mean of their dreams' returns
     two = [[base, base + 0.02], [base, base]]
     assert judge_margin(two, [[0, 1], [0, 1]], 0, [0, 1])["lead"] == pytest.approx(0.01)
+
+
+def test_cli_time_limit_fail_is_trained_with_and_saved(data, tmp_path):
+    """`train-agent --time-limit fail`: the 22.5 s rule as the field's (reward 0, not
+    bootstrapped) reaches the dream and the saved config; a bad value is refused, naming it,
+    before anything is written."""
+    root, path, _ = data
+    base = [sys.executable, "-m", "dreamfill.cli", "train-agent", "--model", str(root / "wm"),
+            "--data", str(path), "--episodes", "3", "--n-envs", "2", "--n-steps", "16",
+            "--eval-every", "3", "--eval-dreams", "2", "--field-fillings", "0"]  # fmt: skip
+    out = tmp_path / "fail"
+    run = subprocess.run([*base, "--out", str(out), "--time-limit", "fail"],
+                         capture_output=True, text=True)  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    assert json.loads((out / "last" / "config.json").read_text())["agent"]["time_limit"] == "fail"
+    bad = subprocess.run([*base, "--out", str(tmp_path / "bad"), "--time-limit", "never"],
+                         capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode != 0 and "time_limit" in bad.stderr and "Traceback" not in bad.stderr
+    assert not (tmp_path / "bad").exists()

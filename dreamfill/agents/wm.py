@@ -9,6 +9,11 @@ buffer holds n_steps × N transitions. Table 1's n_steps = 512 is the buffer of 
 N dreams each collects ceil(512 / N), so a rollout still holds about 512 transitions and every
 update sees the paper's amount of fresh data with the paper's epochs and minibatch size: the
 same updates per transition (hence per episode) as one dream, only collected N at a time.
+The same updates, not the same learning: with 16 dreams of 32 steps the first rollouts hold
+almost no finished filling (the N dreams start together and the first fillings last 60-80
+steps), and 2 of 10 such runs fell into a policy that never curls; a segment longer than the
+longest filling (`n_envs=4, n_steps=128`) learned per episode as one dream does (README,
+"Batched dreams against one").
 
 **The start** (`AgentConfig.shared_start`, on by default): the dreams prime on exactly the
 entry program's `ticks` samples of each recorded filling — the span the runtime drives on the
@@ -869,6 +874,7 @@ def train_agent(
     from tqdm import tqdm
 
     from dreamfill.dream import BatchedDreamEnv
+    from dreamfill.dream.env import check_options
     from dreamfill.dream.priming import load_fills
 
     t_start = time.perf_counter()
@@ -888,6 +894,7 @@ def train_agent(
         raise ConfigError(f"judge must be one of {JUDGES}, got {config.judge!r}")
     if config.reward_mass not in MASS_RULES:
         raise ConfigError(f"reward_mass must be one of {MASS_RULES}, got {config.reward_mass!r}")
+    check_options(config.time_limit, config.w1)  # the dream's, before anything is written
     if config.restarts > 1:
         return _train_restarts(model_dir, data, out, config, resume, progress, jobs, validation)
     if resume and (out / RESTARTS).is_dir():

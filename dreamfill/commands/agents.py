@@ -66,6 +66,11 @@ def register(app: typer.Typer) -> None:
             bool,
             typer.Option(help="prime the dreams on the entry program's span (else 10 %)"),
         ] = True,
+        time_limit: Annotated[
+            str,
+            typer.Option(help="the dream's 22.5 s rule: truncate (SB3 bootstraps) or fail "
+                              "(the episode ends with reward 0, as the field's filling does)"),
+        ] = "truncate",
         init_command: Annotated[
             str,
             typer.Option(help="initial actor: imitate (the recorded commands), operator, zero"),
@@ -116,7 +121,7 @@ def register(app: typer.Typer) -> None:
                              field_fillings=field_fillings, kappa=kappa, seed=seed,
                              device=device, guard=guard, guard_lambda=guard_lambda,
                              guard_threshold=guard_threshold, reward_mass=reward_mass,
-                             shared_start=shared_start,
+                             shared_start=shared_start, time_limit=time_limit,
                              init_command=init_command, select=select,
                              restarts=restarts, choose=choose, judge=judge,
                              member=member)  # fmt: skip
