@@ -161,10 +161,13 @@ def simulate_cycles(
                     continue
                 rows = g.rows[active]
                 kw = {"view": view[rows]} if g.view else {}
+                every = len(active) == len(g.rows)  # no rows to take out and put back
                 new, action = g.controller.act(
-                    take_rows(carries[j], active), obs[rows].astype(np.float32), **kw
+                    carries[j] if every else take_rows(carries[j], active),
+                    obs[rows].astype(np.float32),
+                    **kw,
                 )
-                carries[j] = put_rows(carries[j], active, new)
+                carries[j] = new if every else put_rows(carries[j], active, new)
                 action = np.asarray(action, dtype=np.float32)
                 name = getattr(g.controller, "name", type(g.controller).__name__)
                 if action.shape != (len(rows), 3):
