@@ -146,6 +146,23 @@ def put_rows(carry: Carry, index: np.ndarray, new: Carry) -> Carry:
     return tree_map(lambda n, o: _put_rows(index, n, o), new, carry)
 
 
+def act_rows(
+    controller: Controller, carry: Carry, mask: np.ndarray, obs: np.ndarray, **kw: Any
+) -> tuple[Carry, np.ndarray]:
+    """`act` on the rows in `mask` [n] of `carry` alone, the others keeping theirs: the new
+    carry and the actions [mask.sum(), 3] float32, checked. `obs` [mask.sum(), 6], and any
+    per-row `kw` such as the field's `view`, are those rows'. Where every row is in `mask`,
+    the whole carry is stepped as it is (no rows taken out and put back)."""
+    mask = np.asarray(mask, dtype=bool)
+    name = getattr(controller, "name", type(controller).__name__)
+    if mask.all():
+        new, action = controller.act(carry, obs, **kw)
+        return new, check_action(action, len(mask), name)
+    index = np.flatnonzero(mask)
+    new, action = controller.act(take_rows(carry, index), obs, **kw)
+    return put_rows(carry, index, new), check_action(action, len(index), name)
+
+
 def take_rows(carry: Carry, index: Any) -> Carry:
     """The carry of some machines (indices or a mask)."""
     return tree_map(lambda a: a[index], carry)
@@ -279,7 +296,8 @@ def runtime_reset(controller: Controller, state: RuntimeState, mask: np.ndarray)
     )
 
 
-def _check_action(action: Any, n: int, name: str) -> np.ndarray:
+def check_action(action: Any, n: int, name: str) -> np.ndarray:
+    """A controller's action as float32 [n, 3], or a ValueError naming the controller."""
     if hasattr(action, "detach"):
         action = action.detach().cpu().numpy()
     a = np.asarray(action, dtype=np.float32)
@@ -327,7 +345,7 @@ def run_tick(
     controlled = np.zeros(n, dtype=bool)
     if loading.any():
         new_carry, action = controller.act(carry, obs)
-        action = _check_action(action, n, getattr(controller, "name", "?"))
+        action = check_action(action, n, getattr(controller, "name", "?"))
         carry = select_rows(loading, new_carry, carry)
         n_entry = entry.ticks if entry is not None else 0
         in_entry = loading & (tick < n_entry)

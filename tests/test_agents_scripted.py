@@ -139,6 +139,9 @@ def test_the_fields_driver_takes_any_controller_and_holds_its_command():
         np.testing.assert_allclose(sent, held[: len(sent)], atol=1e-6)
     with pytest.raises(ValueError, match="holds 2 sequences"):
         replay.initial(1)
+    for bad in ([np.zeros((5, 6))], [np.zeros(9)], [np.full((4, 3), np.nan)], []):
+        with pytest.raises(ValueError, match=r"replay: sequence|replay: expected"):
+            Replay(bad)
 
 
 def test_the_fields_driver_refuses_what_it_cannot_drive():
@@ -161,5 +164,6 @@ def test_the_fields_driver_refuses_what_it_cannot_drive():
         def act(self, carry, obs):
             return carry, np.zeros((len(obs), 2))
 
-    with pytest.raises(ValueError, match=r"shape \(1, 2\) for 1 machines"):
+    shape = r"'held' returned an action of shape \(1, 2\), expected \(1, 3\)"
+    with pytest.raises(ValueError, match=shape):
         simulate_cycles(MACHINES["L576"], mats, [Wrong(1)], seed=1)

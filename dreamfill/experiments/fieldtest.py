@@ -55,6 +55,7 @@ class FieldTestConfig:
 def load_controllers(names: tuple[str, ...], models: Path | None, operator: str, seed: int):
     """{name: Controller}; a UserError names an unknown name or a missing model directory."""
     from dreamfill.agents import load_controller
+
     if not names:
         raise UserError("--controllers: expected at least one controller name")
     out = {}
@@ -128,6 +129,7 @@ def field_test(config: FieldTestConfig, models: Path | None, out: Path, progress
     from tqdm import tqdm
 
     from dreamfill.agents.fieldrun import run_fillings
+
     if config.trials < 1:
         raise ConfigError(f"--trials {config.trials}: expected at least one trial")
     material = resolve_material(config.material)

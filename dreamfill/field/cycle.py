@@ -9,7 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from dreamfill.controller import Controller, concat_rows, decides, put_rows, take_rows
+from dreamfill.controller import Controller, act_rows, concat_rows, decides
 from dreamfill.cycle import APPROACH_MAX, EXIT_TIME, OUTCOMES
 from dreamfill.field.machines import Machine
 from dreamfill.field.materials import Material
@@ -156,26 +156,16 @@ def simulate_cycles(
         if loading.any():
             view = field.fill_view()  # what an operator sees of the bucket (not a sensor signal)
             for j, g in enumerate(groups):
-                active = np.flatnonzero(loading[g.rows])
-                if not len(active):
+                active = loading[g.rows]
+                if not active.any():
                     continue
                 rows = g.rows[active]
                 kw = {"view": view[rows]} if g.view else {}
-                every = len(active) == len(g.rows)  # no rows to take out and put back
-                new, action = g.controller.act(
-                    carries[j] if every else take_rows(carries[j], active),
-                    obs[rows].astype(np.float32),
-                    **kw,
+                carries[j], action = act_rows(
+                    g.controller, carries[j], active, obs[rows].astype(np.float32), **kw
                 )
-                carries[j] = new if every else put_rows(carries[j], active, new)
-                action = np.asarray(action, dtype=np.float32)
-                name = getattr(g.controller, "name", type(g.controller).__name__)
-                if action.shape != (len(rows), 3):
-                    raise ValueError(
-                        f"controller {name!r} gave commands of shape {action.shape} for "
-                        f"{len(rows)} machines; expected [{len(rows)}, 3] (ACTIONS order)"
-                    )
                 if not np.isfinite(action).all():
+                    name = getattr(g.controller, "name", type(g.controller).__name__)
                     raise ValueError(f"controller {name!r} gave a non-finite command")
                 change = decides(tick[rows], 0, max(int(getattr(g.controller, "hold", 1)), 1))
                 u[rows[change]] = action[change]

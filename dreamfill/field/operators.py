@@ -555,9 +555,16 @@ class Replay(Controller):
 
     def __init__(self, commands: Sequence[np.ndarray], name: str = "replay") -> None:
         super().__init__(0)
-        seqs = [np.asarray(c, dtype=np.float32).reshape(-1, 3) for c in commands]
-        if not seqs or min(len(c) for c in seqs) == 0:
+        seqs = [np.asarray(c, dtype=np.float32) for c in commands]
+        if not seqs:
             raise ValueError("replay: expected one or more command sequences [n_i > 0, 3]")
+        for i, c in enumerate(seqs):
+            if c.ndim != 2 or c.shape[1] != 3 or len(c) == 0 or not np.isfinite(c).all():
+                raise ValueError(
+                    f"replay: sequence {i} has shape {c.shape}"
+                    f"{'' if np.isfinite(c).all() else ' and non-finite values'}; expected "
+                    "finite commands [n > 0, 3] in ACTIONS order"
+                )
         longest = max(len(c) for c in seqs)
         self.table = np.stack([np.concatenate([c, np.repeat(c[-1:], longest - len(c), 0)])
                                for c in seqs])  # fmt: skip

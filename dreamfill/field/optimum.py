@@ -31,7 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from dreamfill.controller import concat_rows, put_rows, take_rows
+from dreamfill.controller import act_rows, concat_rows
 from dreamfill.cycle import APPROACH_MAX, EXIT_TIME, OUTCOMES, reward
 from dreamfill.errors import ConfigError
 from dreamfill.field.machines import MACHINES, Machine
@@ -273,11 +273,9 @@ def operator_policy(names: Sequence[str], seeds: Sequence[int]) -> Policy:
 
     def act(obs, t_load, active, view):
         nonlocal carry
-        rows = np.flatnonzero(active)
-        new, u = controllers[0].act(take_rows(carry, rows), obs[rows], view=view[rows])
-        carry = put_rows(carry, rows, new)
+        carry, u = act_rows(controllers[0], carry, active, obs[active], view=view[active])
         out = np.zeros((len(active), _N_ACT))
-        out[rows] = u
+        out[active] = u
         return out
 
     return act
