@@ -13,12 +13,12 @@ then compare them:
     python benchmarks/learning_curves.py --setting "16 dreams=runs/n16-s0,runs/n16-s1" \\
         --setting "1 dream=runs/n1-s0,runs/n1-s1" --out runs/curves.png [--json FILE]
 
-Per setting, over its seeds: the training episodes' reward and loading time (`curves.csv`, a
-moving mean over `--window` episodes, then the mean of the seeds), each evaluation's dream and
-field reward (`eval.csv`), the wall time (`timing.json`) and the plateau: the first episode
-whose moving mean, over a whole window, reaches 95 % of the last window's, and about when
-(the wall time in proportion to the agent steps). The figure draws the curves and the
-evaluations; the table prints the last window's means and the last evaluation.
+Per setting, over its seeds: the training episodes' reward and loading time (`curves.csv`, a moving
+mean over `--window` episodes, then the mean of the seeds), each evaluation's dream and field reward
+(`eval.csv`), the wall time (`timing.json`), the runs trapped (`TRAP`) and the plateau: the first
+episode whose moving mean, over a whole window, reaches 95 % of the last window's, and about when
+(the wall time in proportion to the agent steps). The figure draws the curves and the evaluations;
+the table prints the last window's means and the last evaluation.
 """
 
 from __future__ import annotations
@@ -34,6 +34,19 @@ from dreamfill.savedmodel import write_text_atomic
 
 PLATEAU = 0.95
 """Share of the final moving-mean reward that counts as the plateau."""
+TRAP = 0.3
+"""A run is trapped where the moving mean of its reward over `TRAP_WINDOW` episodes stays
+under this for `TRAP_LENGTH` episodes in a row: dreams that end at 22.5 s or stuck,
+unrewarded, nearly every time. (Most runs of every setting dip under it for tens of episodes
+early on and come out.)"""
+TRAP_WINDOW = 100
+TRAP_LENGTH = 500
+
+
+def longest_run(flags: np.ndarray) -> int:
+    """The most consecutive True values."""
+    edges = np.diff(np.r_[0, flags.astype(np.int8), 0])
+    return int((np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)).max(initial=0))
 
 
 CURVES = ("episode", "timesteps", "reward", "loading_time")
@@ -101,6 +114,8 @@ def summarise(dirs: list[Path], window: int) -> dict:
     first = full + int(np.argmax(reward[full:] >= PLATEAU * reward[-1]))
     steps = np.mean([c["timesteps"][first] / c["timesteps"][n - 1] for c in curves])
     wall = float(np.mean([wall_time(d / "timing.json") for d in dirs]))
+    trapped = [d.name for d, c in zip(dirs, curves, strict=True)
+               if longest_run(moving_mean(c["reward"], TRAP_WINDOW) < TRAP) >= TRAP_LENGTH]
     return {
         "runs": [str(d) for d in dirs],
         "episodes": int(n),
@@ -114,6 +129,7 @@ def summarise(dirs: list[Path], window: int) -> dict:
         "wall_s": wall,
         "plateau_episode": first + 1,
         "plateau_s": float(steps * wall),
+        "trapped": trapped,
     }
 
 
@@ -155,12 +171,13 @@ def main() -> None:
 
     print(f"{'setting':<16}{'seeds':>6}{'reward, last window':>21}{'loading time':>14}"
           f"{'last eval dream':>17}{'field':>8}{'wall [s]':>10}"
-          f"{'plateau: episode, s':>21}")  # fmt: skip
+          f"{'plateau: episode, s':>21}  trapped")  # fmt: skip
     for label, r in results.items():
         print(f"{label:<16}{len(r['runs']):>6}{r['reward'][-1]:>21.3f}"
               f"{r['loading_time'][-1]:>14.2f}{r['eval_dream'][-1]:>17.3f}"
               f"{r['eval_field'][-1]:>8.3f}{r['wall_s']:>10.0f}"
-              f"{r['plateau_episode']:>14d}{r['plateau_s']:>7.0f}")  # fmt: skip
+              f"{r['plateau_episode']:>14d}{r['plateau_s']:>7.0f}"
+              f"  {len(r['trapped'])} of {len(r['runs'])} {' '.join(r['trapped'])}")  # fmt: skip
     print(f"wrote {args.out}")
     if args.json is not None:
         out = {label: {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in r.items()}

@@ -69,6 +69,7 @@ def test_ppo_in_the_dream_end_to_end_and_reload(data):
     assert any((out / "tensorboard").rglob("events.out.tfevents*"))
     timing = json.loads((out / "timing.json").read_text())
     assert timing["episodes"] == 6 and timing["dream_s"] > 0
+    assert timing["critic_warmup_episodes"] == 1  # a quarter of 6, of the default 200
     ctrl = load_controller(out, "last")
     assert isinstance(ctrl, WMController) and ctrl.hold == 15
     again = load_wm_controller(out / "best")
@@ -673,3 +674,57 @@ def test_cli_time_limit_fail_is_trained_with_and_saved(data, tmp_path):
                          capture_output=True, text=True)  # fmt: skip
     assert bad.returncode != 0 and "time_limit" in bad.stderr and "Traceback" not in bad.stderr
     assert not (tmp_path / "bad").exists()
+
+
+class _CountingDreams:
+    """A VecEnv of 2 'dreams' whose observation is one-hot in a slot: dream 0's episodes visit
+    slots 0-3 and end with reward 1 (terminated); dream 1's visit slots 4-9 and are cut by the
+    time limit with reward 0.5 and a last observation of slot 10."""
+
+    num_envs = 2
+
+    def __init__(self, dim: int) -> None:
+        self.dim, self.t = dim, np.zeros(2, dtype=int)
+
+    def obs(self, slots):
+        o = np.zeros((len(slots), self.dim), dtype=np.float32)
+        o[np.arange(len(slots)), slots] = 1.0
+        return o
+
+    def reset(self):
+        self.t[:] = 0
+        return self.obs(self.t + [0, 4])
+
+    def step(self, action):
+        self.t += 1
+        ends = self.t == np.array([4, 6])
+        rewards = np.where(ends, [1.0, 0.5], 0.0).astype(np.float32)
+        infos = [{} for _ in range(2)]
+        if ends[1]:
+            infos[1] = {"TimeLimit.truncated": True, "terminal_observation": self.obs([10])[0]}
+        self.t[ends] = 0
+        return self.obs(self.t + [0, 4]), rewards, ends, infos
+
+
+def test_critic_warmup_fits_the_discounted_returns_and_bootstraps_the_time_limit(data):
+    """`warm_critic`: V(s_t) → Σ γ^k r_{t+k} for a terminated episode, and → that plus
+    γ^(T−t)·V(last observation) for one cut by the time limit; the actor is untouched."""
+    from dreamfill.agents.wm import _make_ppo, warm_critic
+
+    root, path, _ = data
+    dream = BatchedDreamEnv(2, root / "wm", path, seed=0)
+    ppo = _make_ppo(dream, AgentConfig(n_envs=2, n_steps=8), root / "tb-critic")
+    policy = ppo.policy
+    actor_before = {k: v.clone() for k, v in policy.state_dict().items() if "value" not in k}
+    env = _CountingDreams(dream.observation_space.shape[0])
+    gamma = 0.9
+    steps, loss, finished = warm_critic(policy, env, 9, gamma, epochs=300, seed=0)
+    assert len(finished) == 9 and steps == 2 * 24 and loss < 1e-3  # the 9th ends at step 24
+    with torch.no_grad():
+        v = policy.predict_values(torch.from_numpy(env.obs(np.arange(11))))[:, 0].numpy()
+    np.testing.assert_allclose(v[:4], gamma ** np.arange(3, -1, -1), atol=0.02)
+    assert abs(v[10]) > 0.05  # the bootstrap is seen (slot 10 is never a target itself)
+    cut = 0.5 + gamma * v[10]
+    np.testing.assert_allclose(v[4:10], cut * gamma ** np.arange(5, -1, -1), atol=0.02)
+    for k, before in actor_before.items():
+        torch.testing.assert_close(policy.state_dict()[k], before, rtol=0, atol=0)

@@ -9,11 +9,15 @@ buffer holds n_steps × N transitions. Table 1's n_steps = 512 is the buffer of 
 N dreams each collects ceil(512 / N), so a rollout still holds about 512 transitions and every
 update sees the paper's amount of fresh data with the paper's epochs and minibatch size: the
 same updates per transition (hence per episode) as one dream, only collected N at a time.
-The same updates, not the same learning: with 16 dreams of 32 steps the first rollouts hold
-almost no finished filling (the N dreams start together and the first fillings last 60-80
-steps), and 2 of 10 such runs fell into a policy that never curls; a segment longer than the
-longest filling (`n_envs=4, n_steps=128`) learned per episode as one dream does (README,
-"Batched dreams against one").
+
+*The critic first* (`AgentConfig.critic_warmup`, `warm_critic`). PPO starts from an actor that
+already fills (`init_command`), but SB3's critic is random, and at Table 1's learning rate it
+stays poor for thousands of episodes: the first advantages are noise, and in 3 of 20 runs of
+16 dreams (2 of 10 at 32 steps, 1 of 10 at 128) they moved the actor into a policy that
+never curls to the exit angle, whose dreams all end at 22.5 s. Fitting the critic to the
+returns of the initial actor's first 200 dream episodes before PPO's first update removed the
+trap (0 of 20), and 16 dreams then learned per episode as one does (README, "Batched dreams
+against one").
 
 **The start** (`AgentConfig.shared_start`, on by default): the dreams prime on exactly the
 entry program's `ticks` samples of each recorded filling — the span the runtime drives on the
@@ -162,6 +166,12 @@ class AgentConfig:
     entry span; `zero`, SB3's mean (0, 0, 0), whose dreams never reach the exit angle."""
     imitation_epochs: int = 30
     """Passes over the recorded decisions when `init_command` is `imitate`."""
+    critic_warmup: int = 200
+    """Dream episodes of the initial actor whose discounted returns the critic is fitted to
+    before PPO's first update (`warm_critic`), counted among `episodes` and at most a quarter
+    of them; 0: SB3's random critic, as in the paper."""
+    critic_epochs: int = 30
+    """Passes over those episodes' states when fitting the critic."""
     log_std_init: float = -1.0
     """Initial log standard deviation of the policy's Gaussian (SB3's default is 0: std 1,
     a command swinging over its whole range every 225 ms)."""
@@ -515,11 +525,89 @@ def imitate(policy: Any, z: torch.Tensor, target: torch.Tensor, epochs: int, see
     return float(loss.detach())
 
 
+def episode_row(episode: int, timesteps: int, reward: float, info: dict) -> dict:
+    """One finished dream episode's row of `curves.csv`."""
+    return {"episode": float(episode), "timesteps": float(timesteps), "reward": float(reward),
+            "loading_time": float(info["loading_time"]),
+            "predicted_mass": float(info["predicted_mass"]),
+            "halted": float(info.get("halted", False))}  # fmt: skip
+
+
+def warm_critic(policy: Any, env: Any, episodes: int, gamma: float, epochs: int,
+                seed: int) -> tuple[int, float, list[tuple[int, float, dict]]]:  # fmt: skip
+    """Fit the SB3 policy's critic to the discounted returns of its own actor's dream episodes,
+    before PPO's first update; (dream steps played, the final loss, each finished episode's
+    steps so far, last reward and info). The actor is left as is.
+
+    PPO's advantages are the returns minus the critic's values. A random critic makes them noise,
+    and at Table 1's learning rate (1e-5) the critic takes thousands of episodes to learn. Meanwhile
+    the noise moves an actor that already fills (from `operator` or `imitate`) where no dream
+    reaches the exit angle. With 16 dreams, 3 of 20 runs fell into that trap, and none with this
+    warm-up (README, "Batched dreams against one"). The remedy is the one used when RL starts from a
+    demonstrated policy: learn its value first. `episodes` complete episodes are played with the
+    actor's own exploration noise, as PPO's rollouts will be, and each state's target is its
+    discounted return. An episode cut by the time limit in `truncate` mode ends with γ·V(its last
+    observation), as SB3 bootstraps it, recomputed every epoch.
+    """
+    n = env.num_envs
+    obs = env.reset()
+    open_obs: list[list[np.ndarray]] = [[] for _ in range(n)]
+    open_rew: list[list[float]] = [[] for _ in range(n)]
+    xs, returns, tails, tail_of, coeff = [], [], [], [], []
+    steps = 0
+    finished: list[tuple[int, float, dict]] = []
+    while len(finished) < episodes:
+        action, _ = policy.predict(obs, deterministic=False)
+        next_obs, rewards, dones, infos = env.step(action)
+        steps += n
+        for i in range(n):
+            open_obs[i].append(obs[i])
+            open_rew[i].append(float(rewards[i]))
+            if not dones[i]:
+                continue
+            r = np.asarray(open_rew[i])
+            disc = gamma ** np.arange(len(r))
+            g = np.cumsum((r * disc)[::-1])[::-1] / disc  # Σ_k γ^k r_{t+k}
+            xs.append(np.stack(open_obs[i]))
+            returns.append(g)
+            k = -1
+            if infos[i].get("TimeLimit.truncated", False):
+                tails.append(infos[i]["terminal_observation"])
+                k = len(tails) - 1
+            tail_of.append(np.full(len(r), k))
+            coeff.append(gamma ** np.arange(len(r), 0, -1) * (k >= 0))
+            open_obs[i], open_rew[i] = [], []
+            finished.append((steps, float(rewards[i]), infos[i]))
+            if len(finished) == episodes:  # exactly `episodes`, as PPO's count stops
+                break
+        obs = next_obs
+    x = torch.as_tensor(np.concatenate(xs), dtype=torch.float32, device=policy.device)
+    g = torch.as_tensor(np.concatenate(returns), dtype=torch.float32, device=policy.device)
+    c = torch.as_tensor(np.concatenate(coeff), dtype=torch.float32, device=policy.device)
+    tail_idx = torch.as_tensor(np.concatenate(tail_of).clip(0), device=policy.device)
+    tail_x = torch.as_tensor(np.stack(tails) if tails else np.zeros((1, x.shape[1])),
+                             dtype=torch.float32, device=policy.device)  # fmt: skip
+    critic = [*policy.mlp_extractor.value_net.parameters(), *policy.value_net.parameters()]
+    opt = torch.optim.Adam(critic, lr=1e-3)
+    gen = torch.Generator().manual_seed(seed)
+    loss = torch.tensor(float("nan"))
+    for _ in range(epochs):
+        with torch.no_grad():
+            target = g + c * policy.predict_values(tail_x)[:, 0][tail_idx]
+        for idx in torch.randperm(len(x), generator=gen).split(256):
+            loss = ((policy.predict_values(x[idx])[:, 0] - target[idx]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    return steps, float(loss.detach()), finished
+
+
 class _Timer:
-    """Wall time spent in the dream (env steps), in rollouts, and in gradient steps."""
+    """Wall time spent in the dream (env steps), in rollouts, in gradient steps, in
+    evaluations and in the critic's warm-up (its dream steps included)."""
 
     def __init__(self) -> None:
-        self.dream = self.rollout = self.train = self.eval = 0.0
+        self.dream = self.rollout = self.train = self.eval = self.warmup = 0.0
         self._mark = time.perf_counter()
 
 
@@ -1076,11 +1164,7 @@ def train_agent(
                 report(min(int(dones.sum()), config.episodes - done_eps))
             for i in np.flatnonzero(dones):
                 done_eps += 1
-                row = {"episode": float(done_eps), "timesteps": float(self.num_timesteps),
-                       "reward": float(rewards[i]),
-                       "loading_time": float(infos[i]["loading_time"]),
-                       "predicted_mass": float(infos[i]["predicted_mass"]),
-                       "halted": float(infos[i].get("halted", False))}  # fmt: skip
+                row = episode_row(done_eps, self.num_timesteps, rewards[i], infos[i])
                 curves.append(row)
                 self.logger.record_mean("episode/reward", row["reward"])
                 self.logger.record_mean("episode/loading_time", row["loading_time"])
@@ -1097,16 +1181,32 @@ def train_agent(
 
     if config.select in ("field", "others") and not evals:
         evaluate()  # the imitated policy before PPO: a candidate like every later one
+    # the critic first (`warm_critic`), on a fresh run
+    warm = min(config.critic_warmup, config.episodes // 4) if not state else 0
+    critic_loss = float("nan")
+    if warm:
+        t0 = time.perf_counter()
+        steps, critic_loss, finished = warm_critic(ppo.policy, env.venv, warm, TABLE1.gamma,
+                                                   config.critic_epochs, config.seed)
+        timer.warmup = time.perf_counter() - t0
+        for at, r, info in finished:
+            done_eps += 1
+            curves.append(episode_row(done_eps, at, r, info))
+        ppo.num_timesteps = steps
+        bar.update(warm)
+        if report is not None:
+            report(warm)
     if done_eps < config.episodes:
         timer._mark = time.perf_counter()
-        ppo.learn(total_timesteps=10**12, callback=Episodes(), reset_num_timesteps=not resume,
+        ppo.learn(total_timesteps=10**12, callback=Episodes(),
+                  reset_num_timesteps=not (resume or warm),
                   tb_log_name="ppo", progress_bar=False)  # fmt: skip
         timer.rollout += time.perf_counter() - timer._mark  # the rollout learn stopped in
     bar.close()
     if not evals or evals[-1]["episodes"] != done_eps:
         evaluate()
     seconds = time.perf_counter() - t_start
-    learn = timer.rollout + timer.train
+    learn = timer.rollout + timer.train + timer.warmup
     timing = {
         "wall_s": seconds,
         "episodes": done_eps,
@@ -1120,6 +1220,9 @@ def train_agent(
         "n_envs": config.n_envs,
         "n_steps_per_env": config.steps_per_env(),
         "imitation_mse": imitation_loss,
+        "critic_warmup_episodes": warm,
+        "critic_warmup_s": timer.warmup,
+        "critic_warmup_mse": critic_loss,
     }
     savedmodel.write_json_atomic(out / "timing.json", timing)
     env.close()

@@ -75,6 +75,11 @@ def register(app: typer.Typer) -> None:
             str,
             typer.Option(help="initial actor: imitate (the recorded commands), operator, zero"),
         ] = "imitate",
+        critic_warmup: Annotated[
+            int,
+            typer.Option(help="episodes of the initial actor whose returns the critic is "
+                              "fitted to before PPO (0: a random critic, the paper's)"),
+        ] = 200,
         select: Annotated[
             str,
             typer.Option(help="best/ by the dream's reward, the field's (training piles), "
@@ -122,7 +127,8 @@ def register(app: typer.Typer) -> None:
                              device=device, guard=guard, guard_lambda=guard_lambda,
                              guard_threshold=guard_threshold, reward_mass=reward_mass,
                              shared_start=shared_start, time_limit=time_limit,
-                             init_command=init_command, select=select,
+                             init_command=init_command, critic_warmup=critic_warmup,
+                             select=select,
                              restarts=restarts, choose=choose, judge=judge,
                              member=member)  # fmt: skip
         r = train_agent(model, data, out, config, resume=resume, jobs=jobs,
