@@ -728,3 +728,7 @@ def test_critic_warmup_fits_the_discounted_returns_and_bootstraps_the_time_limit
     np.testing.assert_allclose(v[4:10], cut * gamma ** np.arange(5, -1, -1), atol=0.02)
     for k, before in actor_before.items():
         torch.testing.assert_close(policy.state_dict()[k], before, rtol=0, atol=0)
+    for bad in ({"critic_warmup": -1}, {"critic_epochs": 0}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            train_agent(root / "wm", path, root / "bad-critic", AgentConfig(**bad))
+    assert not (root / "bad-critic").exists()

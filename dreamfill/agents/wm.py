@@ -969,10 +969,14 @@ def train_agent(
     out = Path(out)
     last_dir, best_dir = out / savedmodel.LAST, out / savedmodel.BEST
     if min(config.episodes, config.n_envs, config.eval_every, config.restarts,
-           config.choose_dreams) < 1:  # fmt: skip
+           config.choose_dreams, config.critic_epochs) < 1:  # fmt: skip
         raise ConfigError(
-            "episodes, n_envs, eval_every, restarts and choose_dreams must be positive integers"
+            "episodes, n_envs, eval_every, restarts, choose_dreams and critic_epochs must be "
+            "positive integers"
         )
+    if config.critic_warmup < 0:
+        raise ConfigError(f"critic_warmup must be 0 (none) or more episodes, got "
+                          f"{config.critic_warmup}")  # fmt: skip
     if config.choose not in CHOICES or (config.choose != "own" and config.restarts < 2):
         raise ConfigError(
             f"choose must be one of {CHOICES} ('others', 'all', 'fittest' and 'validated' with "
