@@ -154,7 +154,7 @@ def act_rows(
     per-row `kw` such as the field's `view`, are those rows'. Where every row is in `mask`,
     the whole carry is stepped as it is (no rows taken out and put back)."""
     mask = np.asarray(mask, dtype=bool)
-    name = getattr(controller, "name", type(controller).__name__)
+    name = controller_name(controller)
     if mask.all():
         new, action = controller.act(carry, obs, **kw)
         return new, check_action(action, len(mask), name)
@@ -296,6 +296,11 @@ def runtime_reset(controller: Controller, state: RuntimeState, mask: np.ndarray)
     )
 
 
+def controller_name(controller: Any) -> str:
+    """How errors name a controller: its `name`, else its class's."""
+    return str(getattr(controller, "name", type(controller).__name__))
+
+
 def check_action(action: Any, n: int, name: str) -> np.ndarray:
     """A controller's action as float32 [n, 3], or a ValueError naming the controller."""
     if hasattr(action, "detach"):
@@ -345,7 +350,7 @@ def run_tick(
     controlled = np.zeros(n, dtype=bool)
     if loading.any():
         new_carry, action = controller.act(carry, obs)
-        action = check_action(action, n, getattr(controller, "name", "?"))
+        action = check_action(action, n, controller_name(controller))
         carry = select_rows(loading, new_carry, carry)
         n_entry = entry.ticks if entry is not None else 0
         in_entry = loading & (tick < n_entry)

@@ -512,13 +512,23 @@ def imitate(policy: Any, z: torch.Tensor, target: torch.Tensor, epochs: int, see
     loss. The critic and the exploration std are left as they are."""
     actor_params = [*policy.mlp_extractor.policy_net.parameters(),
                     *policy.action_net.parameters()]  # fmt: skip
-    opt = torch.optim.Adam(actor_params, lr=1e-3)
+    return _regress(actor_params, lambda x: policy.action_net(policy.mlp_extractor.policy_net(x)),
+                    z, lambda: target, epochs, seed)  # fmt: skip
+
+
+def _regress(params: list, predict: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor,
+             target: Callable[[], torch.Tensor], epochs: int, seed: int) -> float:  # fmt: skip
+    """Fit `params` by Adam (1e-3) on the MSE of predict(x) against target(), which is
+    re-evaluated before each of the `epochs` passes, in shuffled batches of 256; the last
+    batch's loss."""
+    opt = torch.optim.Adam(params, lr=1e-3)
     gen = torch.Generator().manual_seed(seed)
     loss = torch.tensor(float("nan"))
     for _ in range(epochs):
-        for idx in torch.randperm(len(z), generator=gen).split(256):
-            mean = policy.action_net(policy.mlp_extractor.policy_net(z[idx]))
-            loss = ((mean - target[idx]) ** 2).mean()
+        with torch.no_grad():
+            y = target()
+        for idx in torch.randperm(len(x), generator=gen).split(256):
+            loss = ((predict(x[idx]) - y[idx]) ** 2).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -588,18 +598,9 @@ def warm_critic(policy: Any, env: Any, episodes: int, gamma: float, epochs: int,
     tail_x = torch.as_tensor(np.stack(tails) if tails else np.zeros((1, x.shape[1])),
                              dtype=torch.float32, device=policy.device)  # fmt: skip
     critic = [*policy.mlp_extractor.value_net.parameters(), *policy.value_net.parameters()]
-    opt = torch.optim.Adam(critic, lr=1e-3)
-    gen = torch.Generator().manual_seed(seed)
-    loss = torch.tensor(float("nan"))
-    for _ in range(epochs):
-        with torch.no_grad():
-            target = g + c * policy.predict_values(tail_x)[:, 0][tail_idx]
-        for idx in torch.randperm(len(x), generator=gen).split(256):
-            loss = ((policy.predict_values(x[idx])[:, 0] - target[idx]) ** 2).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-    return steps, float(loss.detach()), finished
+    loss = _regress(critic, lambda s: policy.predict_values(s)[:, 0], x,
+                    lambda: g + c * policy.predict_values(tail_x)[:, 0][tail_idx], epochs, seed)
+    return steps, loss, finished
 
 
 class _Timer:

@@ -9,7 +9,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from dreamfill.controller import Controller, act_rows, concat_rows, decides
+from dreamfill.controller import Controller, act_rows, concat_rows, controller_name, decides
 from dreamfill.cycle import APPROACH_MAX, EXIT_TIME, OUTCOMES
 from dreamfill.field.machines import Machine
 from dreamfill.field.materials import Material
@@ -165,7 +165,7 @@ def simulate_cycles(
                     g.controller, carries[j], active, obs[rows].astype(np.float32), **kw
                 )
                 if not np.isfinite(action).all():
-                    name = getattr(g.controller, "name", type(g.controller).__name__)
+                    name = controller_name(g.controller)
                     raise ValueError(f"controller {name!r} gave a non-finite command")
                 change = decides(tick[rows], 0, max(int(getattr(g.controller, "hold", 1)), 1))
                 u[rows[change]] = action[change]
