@@ -732,3 +732,17 @@ def test_critic_warmup_fits_the_discounted_returns_and_bootstraps_the_time_limit
         with pytest.raises(ConfigError, match=next(iter(bad))):
             train_agent(root / "wm", path, root / "bad-critic", AgentConfig(**bad))
     assert not (root / "bad-critic").exists()
+
+
+def test_bfloat16_dreams_train_and_a_bad_precision_is_refused(data, tmp_path):
+    root, path, _ = data
+    out = tmp_path / "bf16"
+    config = AgentConfig(episodes=4, n_envs=2, n_steps=8, eval_every=4, eval_dreams=2,
+                         field_fillings=0, critic_warmup=0, precision="bfloat16")  # fmt: skip
+    r = train_agent(root / "wm", path, out, config, progress=False)
+    assert r.episodes == 4
+    saved = json.loads((out / "last" / "config.json").read_text())
+    assert saved["agent"]["precision"] == "bfloat16"
+    with pytest.raises(ConfigError, match="precision"):
+        train_agent(root / "wm", path, tmp_path / "bad", AgentConfig(precision="float16"))
+    assert not (tmp_path / "bad").exists()

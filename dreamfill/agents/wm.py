@@ -115,6 +115,7 @@ from dreamfill.worldmodel.checkpoint import (
     world_members,
 )
 from dreamfill.worldmodel.model import WorldModel
+from dreamfill.worldmodel.rollout import PRECISIONS
 
 KIND = "wm_controller"
 ACTOR = "actor.pt"
@@ -242,6 +243,13 @@ class AgentConfig:
     controller runs beside and is saved with. Without a guard only that member is stepped."""
     device: str = "cpu"
     """Torch device of the dreams and the policy."""
+    precision: str = "float32"
+    """The training and evaluation dreams' LSTM matrix multiply: `float32` or `bfloat16`
+    (on CPU the 512-unit dream at 16 dreams is bound by reading its weights, which bfloat16
+    halves; the judges of `choose` dream in float32)."""
+    compile: bool = False
+    """torch.compile the dreams' MDN head and sampling, and on CPU use the fused C++ LSTM cell
+    (`dream.kernels`; a C++ compiler is needed, about 30 s on first use)."""
 
     def steps_per_env(self) -> int:
         return self.n_steps or max(1, math.ceil(TABLE1.n_steps / self.n_envs))
@@ -988,6 +996,8 @@ def train_agent(
     if config.reward_mass not in MASS_RULES:
         raise ConfigError(f"reward_mass must be one of {MASS_RULES}, got {config.reward_mass!r}")
     check_options(config.time_limit, config.w1)  # the dream's, before anything is written
+    if config.precision not in PRECISIONS:
+        raise ConfigError(f"precision must be one of {list(PRECISIONS)}, got {config.precision!r}")
     if config.restarts > 1:
         return _train_restarts(model_dir, data, out, config, resume, progress, jobs, validation)
     if resume and (out / RESTARTS).is_dir():
@@ -1057,14 +1067,16 @@ def train_agent(
     env = TimedEnv(BatchedDreamEnv(config.n_envs, dream_model, fills, config.kappa, config.w1,
                                    seed=dream_seed, time_limit=config.time_limit,
                                    device=config.device, prime_ticks=prime_ticks, member=follow,
-                                   mass=config.reward_mass, **config.dream_guard()))  # fmt: skip
+                                   mass=config.reward_mass, precision=config.precision,
+                                   compile=config.compile, **config.dream_guard()))  # fmt: skip
     if every and env.venv.dreamer.n_members < 2:
         what = f"guard {config.guard!r}" if config.guard != "none" else "reward_mass 'mean'"
         raise ConfigError(f"{dream_model}: {what} needs an ensemble (train-wm --ensemble K)")
     eval_env = BatchedDreamEnv(config.eval_dreams, dream_model, fills, config.kappa, config.w1,
                                seed=config.seed + 1, time_limit=config.time_limit,
                                device=config.device, prime_ticks=prime_ticks,
-                               member=follow, mass=config.reward_mass)  # fmt: skip
+                               member=follow, mass=config.reward_mass,
+                               precision=config.precision, compile=config.compile)  # fmt: skip
     command = median_command(fills, entry.ticks) if config.init_command == "operator" else None
     ppo = _make_ppo(env, config, out / "tensorboard", command)
     world = load_checkpoint(world_dir, map_location=config.device)

@@ -112,6 +112,13 @@ def register(app: typer.Typer) -> None:
             int, typer.Option(help="ensemble member the dreams follow and the policy runs beside")
         ] = 0,
         device: Annotated[str, typer.Option(help="cpu, cuda or cuda:N")] = "cpu",
+        precision: Annotated[
+            str, typer.Option(help="the dreams' LSTM matrix multiply: float32 or bfloat16")
+        ] = "float32",
+        compile: Annotated[
+            bool, typer.Option(help="torch.compile the dreams' MDN head; on CPU the fused C++ "
+                                    "LSTM cell (needs a C++ compiler)")
+        ] = False,
         jobs: Annotated[
             int, typer.Option(help="restarts trained at once, in processes sharing the torch "
                                    "threads")
@@ -130,7 +137,8 @@ def register(app: typer.Typer) -> None:
                              init_command=init_command, critic_warmup=critic_warmup,
                              select=select,
                              restarts=restarts, choose=choose, judge=judge,
-                             member=member)  # fmt: skip
+                             member=member, precision=precision,
+                             compile=compile)  # fmt: skip
         r = train_agent(model, data, out, config, resume=resume, jobs=jobs,
                         validation=validation)
         t = r.timing
