@@ -281,6 +281,25 @@ def test_imitation_start_fits_the_recorded_commands(data):
     want = ctrl.policy_input(carry, torch.from_numpy(obs[entry.ticks][None]))
     torch.testing.assert_close(z[0], want[0], atol=1e-5, rtol=1e-5)
     np.testing.assert_allclose(target[0], act[entry.ticks : entry.ticks + 15].mean(0), atol=1e-5)
+    # every later decision of this filling: the state after reading its recorded samples one
+    # tick at a time with the controller's own update (`WorldModel.cell`)
+    heights = np.array([g.height for _, g in fills.group_by("fill_id", maintain_order=True)])
+    heights = heights[heights > entry.ticks]
+    assert heights[0] == len(obs)
+    t = torch.arange(len(obs), dtype=torch.float32) * 0.015
+    inputs = ck.normalizer.inputs(torch.from_numpy(obs), torch.from_numpy(act).float(), t)
+    h = c = torch.zeros(1, ck.model.hidden_size)
+    row, checked = 0, 0
+    for k in range(len(obs)):
+        if k >= entry.ticks and (k - entry.ticks) % 15 == 0:
+            x_k = ck.normalizer.encode_obs(torch.from_numpy(obs[k]))
+            torch.testing.assert_close(z[row], torch.cat([x_k, h[0], c[0]]), atol=1e-5, rtol=1e-5)
+            np.testing.assert_allclose(target[row], act[k : k + 15].mean(0), atol=1e-5)
+            row += int((heights > k).sum())
+            checked += 1
+        with torch.no_grad():
+            h, c = ck.model.cell(inputs[k][None], h, c)
+    assert checked >= 2
     env = BatchedDreamEnv(2, root / "wm", path, seed=0)
     ppo = _make_ppo(env, AgentConfig(n_envs=2, n_steps=8), root / "tb-il")
     with torch.no_grad():

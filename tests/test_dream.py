@@ -555,7 +555,8 @@ def test_bf16_gates_keep_the_weights_to_16_bits():
 
 def test_bf16_gates_fall_back_to_the_plain_multiply_where_onednn_cannot_pack(monkeypatch):
     """On a CPU without AVX-512 BW/VL/DQ (or AVX-NE-CONVERT) oneDNN refuses to pack bf16
-    weights; the gates then take the plain bf16 multiply, with the same split weights."""
+    weights; the gates then take the plain bf16 multiply, with the same split weights, and
+    say that float32 is faster there."""
     from dreamfill.worldmodel import rollout
 
     gen = torch.Generator().manual_seed(1)
@@ -563,7 +564,11 @@ def test_bf16_gates_fall_back_to_the_plain_multiply_where_onednn_cannot_pack(mon
     bias = torch.randn(64, generator=gen)
     x = torch.randn(16, 40, generator=gen)
     monkeypatch.setattr(rollout, "onednn_bf16", lambda: False)
-    gates = rollout.GateLinear(weight, bias, torch.bfloat16)
+    with pytest.warns(UserWarning, match="plain bfloat16 kernel"):
+        gates = rollout.GateLinear(weight, bias, torch.bfloat16)
     assert gates.kind == "plain"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rollout.GateLinear(weight, bias, torch.float32)
     ref = x @ weight.T + bias
     assert torch.allclose(gates(x).float(), ref, rtol=2e-2, atol=2e-2)

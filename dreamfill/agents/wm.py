@@ -485,6 +485,8 @@ def imitation_set(
     The world model reads each filling as it runs beside the policy (`WMController`): z at
     loading sample k is (x_k, h, c) after samples 0 … k−1; decisions fall at k = entry_ticks +
     15 j; the target is the operator's mean command over the 15 samples the decision holds.
+    The LSTM reads the samples between two decisions in one `nn.LSTM` call (one step at a
+    time, the paper preset's 512 units took 24 s of `train-agent`'s set-up).
     """
     groups = [g.sort("t") for _, g in fills.group_by("fill_id", maintain_order=True)]
     groups = [g for g in groups if g.height > entry_ticks]
@@ -501,17 +503,19 @@ def imitation_set(
     t = torch.arange(n_max, dtype=torch.float32) * DT
     inputs = normalizer.inputs(obs, act, t.expand(b, n_max))
     x = normalizer.encode_obs(obs)
-    h = torch.zeros(b, hidden)
-    c = torch.zeros(b, hidden)
+    h = torch.zeros(1, b, hidden)
+    c = torch.zeros(1, b, hidden)
     zs, targets = [], []
-    for k in range(n_max):
-        if k >= entry_ticks and (k - entry_ticks) % ACTION_REPEAT == 0:
-            live = lengths > k
-            zs.append(torch.cat([x[live, k], h[live], c[live]], 1))
-            window = act[live, k : k + ACTION_REPEAT]
-            counts = (lengths[live] - k).clamp(max=ACTION_REPEAT).to(torch.float32)
-            targets.append(window.sum(1) / counts[:, None])  # padding is zero
-        h, c = world.cell(inputs[:, k], h, c)
+    read = 0  # samples the LSTM has read
+    for k in range(entry_ticks, n_max, ACTION_REPEAT):
+        if k > read:
+            _, (h, c) = world.lstm(inputs[:, read:k], (h, c))
+            read = k
+        live = lengths > k
+        zs.append(torch.cat([x[live, k], h[0, live], c[0, live]], 1))
+        window = act[live, k : k + ACTION_REPEAT]
+        counts = (lengths[live] - k).clamp(max=ACTION_REPEAT).to(torch.float32)
+        targets.append(window.sum(1) / counts[:, None])  # padding is zero
     return torch.cat(zs), torch.cat(targets)
 
 

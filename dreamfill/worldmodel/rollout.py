@@ -22,6 +22,7 @@ at h = T and h = dream is the dream's own rollout:
 from __future__ import annotations
 
 import functools
+import warnings
 from collections.abc import Callable
 
 import numpy as np
@@ -124,6 +125,13 @@ class GateLinear:
             self.kind = "onednn"
         else:
             self.kind = "plain"
+        if cpu and self.kind == "plain" and dtype == torch.bfloat16:
+            warnings.warn(
+                "bfloat16 dreams on this CPU: oneDNN cannot pack bfloat16 weights without "
+                "AVX-512, so the multiply runs on PyTorch's plain bfloat16 kernel, about 10x "
+                "slower than float32 (precision='float32' is the faster choice here)",
+                stacklevel=2,
+            )
         self._packed: dict[int, torch.Tensor] = {}
         self._split_in: dict[int, torch.Tensor] = {}
 
