@@ -300,6 +300,20 @@ def test_imitation_start_fits_the_recorded_commands(data):
         with torch.no_grad():
             h, c = ck.model.cell(inputs[k][None], h, c)
     assert checked >= 2
+    # at most `max_fillings` of them, drawn with the seed: a subset of the whole set's decisions
+    few, few_target = imitation_set(ck.model, ck.normalizer, fills, entry.ticks, 2, seed=3)
+    again, _ = imitation_set(ck.model, ck.normalizer, fills, entry.ticks, 2, seed=3)
+    assert torch.equal(few, again) and 0 < len(few) < len(z)
+
+    def nearest(a, b):
+        return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist").min(1).values
+
+    assert float(nearest(few, z).max()) < 1e-4
+    n_first = int((heights > entry.ticks).sum())  # rows of the first decision: one per filling
+    assert n_first > 2 and int((nearest(few, z[:n_first]) < 1e-4).sum()) == 2
+    with pytest.raises(ConfigError, match="imitation_fillings"):
+        train_agent(root / "wm", path, root / "bad-imitation", AgentConfig(imitation_fillings=0))
+    assert not (root / "bad-imitation").exists()
     env = BatchedDreamEnv(2, root / "wm", path, seed=0)
     ppo = _make_ppo(env, AgentConfig(n_envs=2, n_steps=8), root / "tb-il")
     with torch.no_grad():

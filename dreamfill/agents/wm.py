@@ -167,6 +167,10 @@ class AgentConfig:
     entry span; `zero`, SB3's mean (0, 0, 0), whose dreams never reach the exit angle."""
     imitation_epochs: int = 30
     """Passes over the recorded decisions when `init_command` is `imitate`."""
+    imitation_fillings: int = 1000
+    """At most this many recorded fillings (drawn with `seed` where there are more) make the
+    imitation set: the world model reads each one whole, about 1.2 TFLOP per 1 000 fillings at
+    512 units (13 s on 2 cores at 90 GFLOP/s), and 1 000 give some 30 000 decisions."""
     critic_warmup: int = 200
     """Dream episodes of the initial actor whose discounted returns the critic is fitted to
     before PPO's first update (`warm_critic`), counted among `episodes` and at most a quarter
@@ -478,20 +482,29 @@ def median_command(fills: pl.DataFrame, after: int) -> np.ndarray:
 
 @torch.no_grad()
 def imitation_set(
-    world: WorldModel, normalizer: Normalizer, fills: pl.DataFrame, entry_ticks: int
+    world: WorldModel,
+    normalizer: Normalizer,
+    fills: pl.DataFrame,
+    entry_ticks: int,
+    max_fillings: int | None = None,
+    seed: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(z [D, 6 + 2H], command [D, 3]) at every 225 ms decision of the recorded fillings.
 
     The world model reads each filling as it runs beside the policy (`WMController`): z at
     loading sample k is (x_k, h, c) after samples 0 … k−1; decisions fall at k = entry_ticks +
     15 j; the target is the operator's mean command over the 15 samples the decision holds.
-    The LSTM reads the samples between two decisions in one `nn.LSTM` call (one step at a
-    time, the paper preset's 512 units took 24 s of `train-agent`'s set-up).
+    The LSTM reads the samples between two decisions in one `nn.LSTM` call, of the fillings
+    still running. Where more than `max_fillings` are long enough, that many are drawn with
+    `seed` (kept in their order).
     """
     groups = [g.sort("t") for _, g in fills.group_by("fill_id", maintain_order=True)]
     groups = [g for g in groups if g.height > entry_ticks]
     if not groups:
         raise ConfigError(f"no recorded filling is longer than the {entry_ticks}-sample entry")
+    if max_fillings is not None and len(groups) > max_fillings:
+        keep = np.random.default_rng(seed).choice(len(groups), max_fillings, replace=False)
+        groups = [groups[i] for i in np.sort(keep)]
     n_max = max(g.height for g in groups)
     b, hidden = len(groups), world.hidden_size
     obs = torch.zeros(b, n_max, len(OBSERVATIONS))
@@ -509,7 +522,9 @@ def imitation_set(
     read = 0  # samples the LSTM has read
     for k in range(entry_ticks, n_max, ACTION_REPEAT):
         if k > read:
-            _, (h, c) = world.lstm(inputs[:, read:k], (h, c))
+            run = lengths > read
+            _, (h_run, c_run) = world.lstm(inputs[run, read:k], (h[:, run], c[:, run]))
+            h[:, run], c[:, run] = h_run, c_run
             read = k
         live = lengths > k
         zs.append(torch.cat([x[live, k], h[0, live], c[0, live]], 1))
@@ -982,10 +997,10 @@ def train_agent(
     out = Path(out)
     last_dir, best_dir = out / savedmodel.LAST, out / savedmodel.BEST
     if min(config.episodes, config.n_envs, config.eval_every, config.restarts,
-           config.choose_dreams, config.critic_epochs) < 1:  # fmt: skip
+           config.choose_dreams, config.critic_epochs, config.imitation_fillings) < 1:  # fmt: skip
         raise ConfigError(
-            "episodes, n_envs, eval_every, restarts, choose_dreams and critic_epochs must be "
-            "positive integers"
+            "episodes, n_envs, eval_every, restarts, choose_dreams, critic_epochs and "
+            "imitation_fillings must be positive integers"
         )
     if config.critic_warmup < 0:
         raise ConfigError(f"critic_warmup must be 0 (none) or more episodes, got "
@@ -1086,7 +1101,8 @@ def train_agent(
     world = load_checkpoint(world_dir, map_location=config.device)
     imitation_loss = float("nan")
     if config.init_command == "imitate" and not state:
-        z, target = imitation_set(world.model, world.normalizer, fills, entry.ticks)
+        z, target = imitation_set(world.model, world.normalizer, fills, entry.ticks,
+                                  config.imitation_fillings, config.seed)  # fmt: skip
         imitation_loss = imitate(ppo.policy, z.to(config.device), target.to(config.device),
                                  config.imitation_epochs, config.seed)  # fmt: skip
     if state:

@@ -128,8 +128,8 @@ class GateLinear:
         if cpu and self.kind == "plain" and dtype == torch.bfloat16:
             warnings.warn(
                 "bfloat16 dreams on this CPU: oneDNN cannot pack bfloat16 weights without "
-                "AVX-512, so the multiply runs on PyTorch's plain bfloat16 kernel, about 10x "
-                "slower than float32 (precision='float32' is the faster choice here)",
+                "AVX-512, so the multiply runs on PyTorch's plain bfloat16 kernel, several "
+                "times slower than float32 (precision='float32' is the faster choice here)",
                 stacklevel=2,
             )
         self._packed: dict[int, torch.Tensor] = {}
