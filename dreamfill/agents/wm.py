@@ -169,8 +169,8 @@ class AgentConfig:
     """Passes over the recorded decisions when `init_command` is `imitate`."""
     imitation_fillings: int = 1000
     """At most this many recorded fillings (drawn with `seed` where there are more) make the
-    imitation set: the world model reads each one whole, about 1.2 TFLOP per 1 000 fillings at
-    512 units (13 s on 2 cores at 90 GFLOP/s), and 1 000 give some 30 000 decisions."""
+    imitation set: the world model reads each one whole, about 1.2 TFLOP per 1 000 fillings of
+    5.5 s at 512 units (16 s on 2 AVX2 cores), and 1 000 give some 30 000 decisions."""
     critic_warmup: int = 200
     """Dream episodes of the initial actor whose discounted returns the critic is fitted to
     before PPO's first update (`warm_critic`), counted among `episodes` and at most a quarter
