@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 from test_worldmodel_data import synthetic_fills
@@ -228,7 +229,12 @@ def test_cli_train_and_eval(fills, tmp_path):
     rel = {h: max(metrics["horizons"][h]["rmse_rel"].values()) for h in ("1", "10", "T")}
     assert 0 < rel["1"] < rel["T"]  # one step ahead is easier than the whole filling
     assert 0 < metrics["mass"]["mape"] < 100
-    assert "final mass MAPE" in out.stdout
+    true_m = np.asarray(metrics["mass"]["true"])
+    for h in ("1", "10", "T", "dream"):
+        rel = (np.asarray(metrics["mass"][f"pred_h{h}"]) - true_m) / true_m * 100
+        assert metrics["mass"][f"bias_h{h}"] == pytest.approx(rel.mean())
+        assert abs(metrics["mass"][f"bias_h{h}"]) <= metrics["mass"][f"mape_h{h}"] + 1e-9
+    assert "final mass MAPE" in out.stdout and "final mass bias" in out.stdout
     assert (ev / "horizons.png").stat().st_size > 10_000 and (ev / "mass.png").is_file()
     out = _cli(
         "eval-wm",

@@ -139,6 +139,7 @@ def _eval_wm(model: Path, data: Path, out: Path) -> None:
                                    str(data))  # fmt: skip
         members.append({"member": k, "mass_mape": m["mass"]["mape"],
                         "mass_mape_hdream": m["mass"]["mape_hdream"],
+                        "mass_bias_hdream": m["mass"]["bias_hdream"],
                         "rmse_rel_hdream": m["horizons"]["dream"]["rmse_rel"]})  # fmt: skip
         if k == 0:  # the figures and metrics of the model a plain load reads
             out.mkdir(parents=True, exist_ok=True)

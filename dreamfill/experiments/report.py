@@ -147,6 +147,8 @@ def collect(preset, out: Path, runs, total_seconds: float) -> dict:
         "world_model": {
             "mass_mape": mass.get("mape"),
             "mass_mape_h_dream": mass.get("mape_hdream"),
+            "mass_bias": mass.get("bias_h1"),
+            "mass_bias_h_dream": mass.get("bias_hdream"),
             "mass_mape_training_mean": mass.get("mape_training_mean"),
             "members": wm.get("members", []),
             "rmse_h1": (wm.get("horizons") or {}).get("1"),
@@ -191,6 +193,9 @@ def write_report(results: dict, path: Path) -> None:
               f"{_f(wm['mass_mape'], '{:.2f} %')} ({_f(wm['mass_mape_h_dream'], '{:.2f} %')}); "
               f"predicting the training mean: {_f(wm['mass_mape_training_mean'], '{:.2f} %')} | "
               f"{PAPER['mass_mape']} |",
+              f"| of it, the mean signed error (bias), h = 1 (h = dream) | "
+              f"{_f(wm.get('mass_bias'), '{:+.2f} %')} "
+              f"({_f(wm.get('mass_bias_h_dream'), '{:+.2f} %')}) | — |",
               *([f"| the same for each of the {len(wm['members'])} ensemble members | "
                  + "; ".join(f"{_f(e['mass_mape'], '{:.2f} %')} "
                              f"({_f(e['mass_mape_hdream'], '{:.2f} %')})"

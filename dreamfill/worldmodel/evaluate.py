@@ -297,9 +297,12 @@ def metrics(seqs: Sequences, result: dict, preset_target_mape: float | None = No
     mass: dict = {"fill_id": seqs.fill_ids.tolist(), "true": true_m.tolist()}
     for h in HORIZONS:
         pred_m = result["mass"][h].astype(np.float64)
-        mape = float(np.mean(np.abs(pred_m - true_m) / np.abs(true_m)) * 100.0)
+        rel = (pred_m - true_m) / np.abs(true_m)
         mass[f"pred_h{h}"] = pred_m.tolist()
-        mass[f"mape_h{h}"] = mape
+        mass[f"mape_h{h}"] = float(np.mean(np.abs(rel)) * 100.0)
+        # The signed mean: a MAPE that is mostly bias weighs every filling alike, so it keeps
+        # their order; one that is not reorders them, and that is what a policy feels.
+        mass[f"bias_h{h}"] = float(np.mean(rel) * 100.0)
     # The paper's Fig. 12 predicts the weight from the recorded trajectory: h = 1.
     mass["mape"] = mass["mape_h1"]
     mean_m = seqs.normalizer.mass_mean
@@ -336,6 +339,10 @@ def format_metrics(m: dict) -> str:
         "final mass MAPE: "
         + ", ".join(f"h={h}: {mass[f'mape_h{h}']:.2f} %" for h in HORIZONS)
         + f" (predicting the training mean: {mass['mape_training_mean']:.2f} %)"
+    )
+    lines.append(
+        "final mass bias (mean signed error): "
+        + ", ".join(f"h={h}: {mass[f'bias_h{h}']:+.2f} %" for h in HORIZONS)
     )
     t = m["targets"]
     h1 = t["h1_rmse_rel_max"]
