@@ -29,7 +29,7 @@ from dreamfill.dream import BatchedDreamEnv
 from dreamfill.errors import CheckpointError, ConfigError
 from dreamfill.field import MACHINES, make_controller, simulate_cycles
 from dreamfill.logs.worksite import FillsConfig, simulate_fills
-from dreamfill.signals import ACTIONS, OBSERVATIONS
+from dreamfill.signals import ACTION_REPEAT, ACTIONS, DT, OBSERVATIONS
 from dreamfill.worldmodel.checkpoint import load_checkpoint, save_checkpoint, world_members
 from dreamfill.worldmodel.model import ModelConfig, WorldModel
 
@@ -286,22 +286,22 @@ def test_imitation_start_fits_the_recorded_commands(data):
     heights = np.array([g.height for _, g in fills.group_by("fill_id", maintain_order=True)])
     heights = heights[heights > entry.ticks]
     assert heights[0] == len(obs)
-    t = torch.arange(len(obs), dtype=torch.float32) * 0.015
+    t = torch.arange(len(obs), dtype=torch.float32) * DT
     inputs = ck.normalizer.inputs(torch.from_numpy(obs), torch.from_numpy(act).float(), t)
     h = c = torch.zeros(1, ck.model.hidden_size)
     row, checked = 0, 0
     for k in range(len(obs)):
-        if k >= entry.ticks and (k - entry.ticks) % 15 == 0:
+        if k >= entry.ticks and (k - entry.ticks) % ACTION_REPEAT == 0:
             x_k = ck.normalizer.encode_obs(torch.from_numpy(obs[k]))
             torch.testing.assert_close(z[row], torch.cat([x_k, h[0], c[0]]), atol=1e-5, rtol=1e-5)
-            np.testing.assert_allclose(target[row], act[k : k + 15].mean(0), atol=1e-5)
+            np.testing.assert_allclose(target[row], act[k : k + ACTION_REPEAT].mean(0), atol=1e-5)
             row += int((heights > k).sum())
             checked += 1
         with torch.no_grad():
             h, c = ck.model.cell(inputs[k][None], h, c)
     assert checked >= 2
     # at most `max_fillings` of them, drawn with the seed: a subset of the whole set's decisions
-    few, few_target = imitation_set(ck.model, ck.normalizer, fills, entry.ticks, 2, seed=3)
+    few, _ = imitation_set(ck.model, ck.normalizer, fills, entry.ticks, 2, seed=3)
     again, _ = imitation_set(ck.model, ck.normalizer, fills, entry.ticks, 2, seed=3)
     assert torch.equal(few, again) and 0 < len(few) < len(z)
 

@@ -406,6 +406,8 @@ def test_bfloat16_dream_stays_close_to_float32(fills, norm):
         out[precision] = z
     diff = np.abs(out["float32"] - out["bfloat16"]).max()
     assert 0 < diff < 0.05
+    with pytest.raises(ConfigError, match="precision must be one of"):
+        DreamEnv(model, fills, kappa=0.0, normalizer=norm, seed=3, precision="float16")
 
 
 # --- bad input ---------------------------------------------------------------------------

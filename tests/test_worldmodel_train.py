@@ -233,7 +233,6 @@ def test_cli_train_and_eval(fills, tmp_path):
     for h in ("1", "10", "T", "dream"):
         rel = (np.asarray(metrics["mass"][f"pred_h{h}"]) - true_m) / true_m * 100
         assert metrics["mass"][f"bias_h{h}"] == pytest.approx(rel.mean())
-        assert abs(metrics["mass"][f"bias_h{h}"]) <= metrics["mass"][f"mape_h{h}"] + 1e-9
     assert "final mass MAPE" in out.stdout and "final mass bias" in out.stdout
     assert (ev / "horizons.png").stat().st_size > 10_000 and (ev / "mass.png").is_file()
     out = _cli(

@@ -115,7 +115,7 @@ from dreamfill.worldmodel.checkpoint import (
     world_members,
 )
 from dreamfill.worldmodel.model import WorldModel
-from dreamfill.worldmodel.rollout import PRECISIONS
+from dreamfill.worldmodel.rollout import check_rollout_precision
 
 KIND = "wm_controller"
 ACTOR = "actor.pt"
@@ -1015,8 +1015,7 @@ def train_agent(
     if config.reward_mass not in MASS_RULES:
         raise ConfigError(f"reward_mass must be one of {MASS_RULES}, got {config.reward_mass!r}")
     check_options(config.time_limit, config.w1)  # the dream's, before anything is written
-    if config.precision not in PRECISIONS:
-        raise ConfigError(f"precision must be one of {list(PRECISIONS)}, got {config.precision!r}")
+    check_rollout_precision(config.precision)
     if config.restarts > 1:
         return _train_restarts(model_dir, data, out, config, resume, progress, jobs, validation)
     if resume and (out / RESTARTS).is_dir():

@@ -42,7 +42,7 @@ from dreamfill.errors import CheckpointError, ConfigError, UserError
 from dreamfill.signals import ACTIONS, DT, OBSERVATIONS
 from dreamfill.worldmodel.checkpoint import load_ensemble
 from dreamfill.worldmodel.model import MASS_INDEX, N_INPUTS, N_TARGETS, Mixture, WorldModel
-from dreamfill.worldmodel.rollout import PRECISIONS, Rollout, mixture_mean
+from dreamfill.worldmodel.rollout import Rollout, check_rollout_precision, mixture_mean
 
 from .kernels import fused_lstm_cell
 from .priming import PrimingSet
@@ -182,8 +182,7 @@ class Dreamer(Rollout):
             raise ConfigError(f"mass must be one of {list(MASS_RULES)}, got {mass!r}")
         if not (isinstance(kappa, int | float) and math.isfinite(kappa) and kappa >= 0):
             raise ConfigError(f"temperature kappa must be a finite number >= 0, got {kappa!r}")
-        if precision not in PRECISIONS:
-            raise ConfigError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+        check_rollout_precision(precision)
         models = [model] if isinstance(model, WorldModel) else list(model)
         cpu = models[0].head.weight.device.type == "cpu"
         # What compiling pays for is the many small ops of the head and sampling; the gates'

@@ -45,6 +45,13 @@ from dreamfill.worldmodel.model import (
 PRECISIONS = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
+def check_rollout_precision(precision: str) -> None:
+    """A ConfigError unless `precision` is one of `PRECISIONS` (the dream's and train-agent's
+    check, made before anything is built or written)."""
+    if precision not in PRECISIONS:
+        raise ConfigError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+
+
 def gate_order(hidden: int) -> torch.Tensor:
     """Rows of PyTorch's gates (i, f, g, o) reordered to (f, i, o, g): one tanh at the end."""
     i, f, g, o = torch.arange(4 * hidden).chunk(4)
@@ -182,8 +189,7 @@ class Rollout:
         precision: str = "float32",
         cell: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
     ) -> None:
-        if precision not in PRECISIONS:
-            raise ConfigError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
+        check_rollout_precision(precision)
         self.model = model.eval()
         self.normalizer = normalizer
         self.kappa = float(kappa)
