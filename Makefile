@@ -26,8 +26,11 @@ demo: .venv
 lint: .venv
 	$(BIN)/ruff check dreamfill tests benchmarks
 
+# One worker per core (pytest-xdist), each on one thread: most tests are single-threaded Python,
+# and two torch processes at two threads each on two cores slow each other many times over.
+# A test file stays on one worker, so its module fixtures are built once.
 test: lint
-	$(BIN)/python -m pytest -q
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m pytest -q -n auto --dist loadfile
 
 test-slow: .venv
 	$(BIN)/python -m pytest -q -m slow

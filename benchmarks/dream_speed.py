@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import torch
+from machine import matmul_gflops
 from tqdm import tqdm
 
 from dreamfill.dataset import Normalizer
@@ -92,20 +93,6 @@ def best_rate(run, count: int, trials: int, seconds: float) -> float:
             if elapsed >= seconds:
                 break
         best = max(best, done / elapsed)
-    return best
-
-
-def matmul_gflops(dtype: torch.dtype, size: int = 2048, trials: int = 5) -> float:
-    """Measured matrix-multiply peak [GFLOP/s] of this machine (best of several)."""
-    a, b = torch.randn(size, size).to(dtype), torch.randn(size, size).to(dtype)
-    for _ in range(2):
-        torch.mm(a, b)
-    best = 0.0
-    for _ in range(trials):
-        start = time.perf_counter()
-        for _ in range(3):
-            torch.mm(a, b)
-        best = max(best, 3 * 2 * size**3 / (time.perf_counter() - start) / 1e9)
     return best
 
 

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import torch
+from machine import matmul_gflops
 
 from dreamfill.dataset import Batch
 from dreamfill.savedmodel import write_text_atomic
@@ -40,12 +41,6 @@ def _timeit(fn, min_time: float, min_reps: int = 3) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return min(times)
-
-
-def matmul_gflops(dtype: torch.dtype, n: int = 2048) -> float:
-    """Measured peak of an n × n matrix multiply [GFLOP/s]."""
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    return 2 * n**3 / _timeit(lambda: torch.mm(a, b), 1.0) / 1e9
 
 
 def step_flops(model: WorldModel) -> float:
