@@ -76,6 +76,19 @@ def test_tiny_pipeline_writes_the_layout_and_results(tiny):
                                      "baseline", "baseline_rl", "field_test_gravel-0-64",
                                      "dream_test_gravel-0-64"}  # fmt: skip
     assert set(saved["dream_test"]["gravel-0-64"]) == set(CONTROLLERS)
+    # The test pile's fillings are the validation machine's, so the dreams primed on them are
+    # compared with a field test on that machine, not with the headline one on the L576.
+    dream_doc = json.loads((out / "dream_test/gravel-0-64/results.json").read_text())
+    assert dream_doc["priming_machines"] == [TINY.validation.machine] != [TINY.machine]
+    truth = json.loads((out / "dream_test/gravel-0-64/field/results.json").read_text())
+    assert truth["config"]["machine"] == TINY.validation.machine
+    assert saved["dream_field"]["gravel-0-64"]["machine"] == TINY.validation.machine
+    kept = saved["dream_field"]["gravel-0-64"]["controllers"]
+    assert {n: r["mass_mean"] for n, r in kept.items()} == {
+        n: r["mass_mean"] for n, r in truth["controllers"].items()}
+    headline = {n: r["mass_mean"] for n, r in saved["field_test"]["gravel-0-64"].items()}
+    assert headline != {n: r["mass_mean"] for n, r in kept.items()}  # another machine's field
+    assert "beside the field on the `validation` machine, whose fillings prime" in report
     assert "![Fig. 14-like, gravel-0-64](field_test/gravel-0-64/fig14.png)" in report
     assert "10.5 %" in report  # the paper's figure beside ours
 
@@ -298,7 +311,8 @@ def test_a_new_field_version_makes_the_field_stages_stale(tmp_path, monkeypatch)
     changed = {n for n in before if before[n] != after[n]}
     on_field = {"worksite", "validation", "imitation", "explore", "wm_controller",
                 "baseline_rl"}
-    assert on_field | {f"field_test_{m}" for m in TINY.materials} == changed
+    tests = {f"{t}_{m}" for t in ("field_test", "dream_test") for m in TINY.materials}
+    assert on_field | tests == changed  # a dream test runs its own field test beside it
 
 
 def test_field_return_is_eq14_discounted_per_agent_step():
@@ -356,3 +370,25 @@ def test_fills_sets_in_processes_are_those_of_one_after_another(tmp_path):
     for c in configs:
         one, two = (pl.read_parquet(tmp_path / j / f"{c.material}.parquet") for j in ("1", "2"))
         assert one.height > 0 and one.equals(two)
+
+
+def test_cli_dream_test_says_when_its_field_is_another_machine(tiny, tmp_path):
+    """dream-test --field with a field test on another machine than the priming fillings'
+    still compares, and says so; with the priming machine's field test it says nothing."""
+    from typer.testing import CliRunner
+
+    from dreamfill.cli import app
+
+    out, _ = tiny
+    args = ["dream-test", "--models", str(out / "models"), "--data",
+            str(out / "data" / "validation.parquet"), "--controllers", "operator,baseline",
+            "--dreams", "2", "--out", str(tmp_path / "dt")]  # fmt: skip
+    other = out / "field_test" / "gravel-0-64" / "results.json"  # the L576
+    same = out / "dream_test" / "gravel-0-64" / "field" / "results.json"  # validation
+    mixed = CliRunner().invoke(app, [*args, "--field", str(other)])
+    assert mixed.exit_code == 0, mixed.output
+    assert "mixes two machines" in mixed.output and "--machine validation" in mixed.output
+    assert "dream vs field Spearman" in mixed.output
+    matched = CliRunner().invoke(app, [*args, "--field", str(same)])
+    assert matched.exit_code == 0, matched.output
+    assert "mixes two machines" not in matched.output

@@ -95,7 +95,13 @@ def register(app: typer.Typer) -> None:
                 f"{r['successes']}/{r['dreams']} filled, reward {r['reward_mean']:.3f}"
             )
         if field is not None:
-            rank = compare(doc["controllers"], json.loads(field.read_text())["controllers"])
+            truth = json.loads(field.read_text())
+            machine, primed = truth.get("config", {}).get("machine"), doc["priming_machines"]
+            if machine is not None and machine not in primed:
+                typer.echo(f"note: the dreams are primed on fillings of {', '.join(primed)}; "
+                           f"{field} ran on {machine}: the comparison mixes two machines (run "
+                           f"field-test --machine {primed[0]} for these dreams' truth)", err=True)
+            rank = compare(doc["controllers"], truth["controllers"])
             typer.echo(
                 f"dream vs field Spearman: mass {rank['mass_spearman']:.2f}, time "
                 f"{rank['time_spearman']:.2f}, reward {rank['reward_spearman']:.2f}"

@@ -11,6 +11,12 @@ x̂) or reaches the 22.5 s limit (truncated). With an ensemble world model, drea
 member i mod K (every member dreams, the controllers' own world models among them).
 `compare` puts dream and field side by side: the rank correlation (Spearman) of the
 controllers' mean mass, loading time and reward in the two.
+
+A dream dreams the machine whose fillings primed it: the world model reads that machine's
+response in the priming samples. So its truth is a field test on that machine
+(`priming_machines`), not necessarily the machine of the headline field test: the test pile's
+recorded fillings are the validation set's, dug by the `validation` machine, whose bucket is
+a tenth smaller than the L576's. The pipeline runs that field test into `FIELD_DIR`.
 """
 
 from __future__ import annotations
@@ -25,6 +31,10 @@ from dreamfill.errors import UserError
 from dreamfill.experiments.fieldtest import MODEL_CONTROLLERS, OPERATOR, load_controllers
 from dreamfill.savedmodel import write_json_atomic
 from dreamfill.table1 import TABLE1
+
+FIELD_DIR = "field"
+"""`DIR/dream_test/<material>/field/`: the pipeline's field test on the priming fillings' machine,
+where that is not the field test's (the dream test's truth; `results.json` as `field-test`)."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +67,14 @@ def pick_data(data: list[Path], material: str) -> Path:
     raise UserError(
         f"no fillings of material {material!r} in {[str(p) for p in data]} to prime the dream on"
     )
+
+
+def priming_machines(source: Path, material: str) -> list[str]:
+    """The machines whose recorded fillings of `material` in `source` prime the dreams."""
+    import polars as pl
+
+    rows = pl.scan_parquet(source).filter(pl.col("material") == material)
+    return sorted(rows.select("machine").unique().collect()["machine"].to_list())
 
 
 def summarize(run: dict, w1: float = TABLE1.w1) -> dict:
@@ -104,6 +122,7 @@ def dream_test(config: DreamTestConfig, models: Path, data: list[Path], out: Pat
     doc = {"config": config.__dict__ | {"controllers": list(config.controllers)},
            "world_model": str(world_dir), "members": dreamer.n_members,
            "priming": str(source),
+           "priming_machines": priming_machines(source, config.material),
            "priming_fill_ids": priming.fill_ids[fills].tolist(),
            "controllers": results}  # fmt: skip
     out = Path(out)

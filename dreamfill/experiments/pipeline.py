@@ -14,6 +14,7 @@ The run directory's layout (the contract other tools rely on)::
     DIR/eval_wm/metrics.json
     DIR/field_test/<material>/          results.json, fillings.csv, fig14.png, fig15.png
     DIR/dream_test/<material>/results.json
+    DIR/dream_test/<material>/field/results.json  (where the priming fillings' machine is another)
     DIR/report.md, DIR/results.json     (timings per stage included)
 """
 
@@ -23,6 +24,7 @@ import dataclasses
 import json
 import multiprocessing
 import os
+import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -150,20 +152,28 @@ def _eval_wm(model: Path, data: Path, out: Path) -> None:
     write_json_atomic(out / "metrics.json", {**first, "members": members})
 
 
-def _field_test(preset, material, models, out):
+def _field_test(preset, material, models, out, machine: str | None = None):
     from dreamfill.experiments.fieldtest import FieldTestConfig, field_test
 
-    config = FieldTestConfig(trials=preset.trials, material=material, machine=preset.machine,
-                             operator=preset.operator, seed=preset.seed)  # fmt: skip
+    config = FieldTestConfig(trials=preset.trials, material=material,
+                             machine=machine or preset.machine, operator=preset.operator,
+                             seed=preset.seed)  # fmt: skip
     field_test(config, models, out)
 
 
 def _dream_test(preset, material, models, data, out):
-    from dreamfill.experiments.dreamtest import DreamTestConfig, dream_test
+    """The dream test, and where its priming fillings are of one other machine than the field
+    test's (the test pile's: the validation machine), the field test on that machine, which
+    is what these dreams are compared with (`dreamtest.FIELD_DIR`)."""
+    from dreamfill.experiments.dreamtest import FIELD_DIR, DreamTestConfig, dream_test
 
     config = DreamTestConfig(material=material, dreams=preset.dreams, operator=preset.operator,
                              seed=preset.seed, kappa=preset.agent.kappa)  # fmt: skip
-    dream_test(config, models, data, out)
+    machines = dream_test(config, models, data, out)["priming_machines"]
+    if len(machines) == 1 and machines[0] != preset.machine:
+        _field_test(preset, material, models, out / FIELD_DIR, machine=machines[0])
+    elif (out / FIELD_DIR).exists():  # an earlier run's, on a machine these dreams do not dream
+        shutil.rmtree(out / FIELD_DIR)
 
 
 def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
@@ -234,8 +244,9 @@ def stages(preset: PipelinePreset, out: Path, jobs: int = 1) -> list[Stage]:
         s.append(Stage(f"field_test_{m}", on_field(cfg), controllers[1:], [d / "results.json"],
                        lambda _, m=m, d=d: _field_test(preset, m, models, d)))  # fmt: skip
     for m in preset.materials:
+        truth = on_field({"trials": preset.trials, "machine": "the priming fillings'"})
         cfg = {"dreams": preset.dreams, "operator": preset.operator, "seed": preset.seed,
-               "material": m, "kappa": preset.agent.kappa}  # fmt: skip
+               "material": m, "kappa": preset.agent.kappa, "truth": truth}  # fmt: skip
         d = out / "dream_test" / m
         s.append(Stage(f"dream_test_{m}", cfg, [*controllers, val, imi, fills],
                        [d / "results.json"],

@@ -11,7 +11,7 @@ import platform
 import time
 from pathlib import Path
 
-from dreamfill.experiments.dreamtest import compare
+from dreamfill.experiments.dreamtest import FIELD_DIR, compare
 from dreamfill.field import FIELD_VERSION
 from dreamfill.savedmodel import write_text_atomic
 from dreamfill.worldmodel.evaluate import TARGET_MAPE_PAPER
@@ -115,9 +115,13 @@ def field_return(r: dict) -> float:
     return float(discounted_return(run).mean())
 
 
+TRUTH_KEYS = ("mass_mean", "time_mean", "successes", "trials")
+"""What results.json's `dream_field` keeps of the field test a dream test is compared with."""
+
+
 def collect(preset, out: Path, runs, total_seconds: float) -> dict:
     """results.json: field and dream tests, world model, agent, checks, timings per stage."""
-    field, dream, rank, priming_sources = {}, {}, {}, {}
+    field, dream, rank, priming_sources, truth = {}, {}, {}, {}, {}
     for m in preset.materials:
         f = _read_json(out / "field_test" / m / "results.json")
         d = _read_json(out / "dream_test" / m / "results.json")
@@ -126,9 +130,15 @@ def collect(preset, out: Path, runs, total_seconds: float) -> dict:
                         for n, r in f["controllers"].items()}  # fmt: skip
         if d:
             dream[m] = d["controllers"]
-        if f and d:
-            rank[m] = compare(d["controllers"], f["controllers"])
+        # The dreams' truth: the field on the priming fillings' machine where that is another.
+        t = _read_json(out / "dream_test" / m / FIELD_DIR / "results.json") or f
+        if t and d:
+            rank[m] = compare(d["controllers"], t["controllers"])
             priming_sources[m] = Path(d["priming"]).name
+            truth[m] = {"machine": t["config"]["machine"],
+                        "priming_machines": d.get("priming_machines"),
+                        "controllers": {n: {k: r[k] for k in TRUTH_KEYS}
+                                        for n, r in t["controllers"].items()}}  # fmt: skip
     wm = _read_json(out / "eval_wm" / "metrics.json") or {}
     mass = wm.get("mass", {})
     evals = _evals(out / "models" / "wm_controller")
@@ -144,6 +154,7 @@ def collect(preset, out: Path, runs, total_seconds: float) -> dict:
         "dream_test": dream,
         "dream_vs_field": rank,
         "dream_priming": priming_sources,
+        "dream_field": truth,
         "world_model": {
             "mass_mape": mass.get("mape"),
             "mass_mape_h_dream": mass.get("mape_hdream"),
@@ -240,9 +251,16 @@ def write_report(results: dict, path: Path) -> None:
         dream = results["dream_test"].get(m)
         if dream:
             rank = results["dream_vs_field"].get(m, {})
+            truth = results.get("dream_field", {}).get(m, {})
+            machine = truth.get("machine", results["config"]["machine"])
+            trials = results["config"]["trials"]
+            where = ("the field test above" if machine == results["config"]["machine"] else
+                     f"the field on the `{machine}` machine, whose fillings prime these dreams "
+                     f"({trials} trials; `dream_test/{m}/{FIELD_DIR}/`)")  # fmt: skip
+            table = truth.get("controllers", table)
             lines += [f"Dream test on {m} ({dream_n(results, m)} dreams per controller, primed "
                       f"on recorded fillings of this material from `{priming(results, m)}`), "
-                      "beside the field:", "",
+                      f"beside {where}:", "",
                       "| controller | dream mass [kg] | field mass [kg] | dream time [s] | "
                       "field time [s] | dream filled | field filled | dreams at a sensor's "
                       "limit |",
