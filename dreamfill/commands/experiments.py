@@ -98,9 +98,11 @@ def register(app: typer.Typer) -> None:
             truth = json.loads(field.read_text())
             machine, primed = truth.get("config", {}).get("machine"), doc["priming_machines"]
             if machine is not None and machine not in primed:
+                hint = (f" (run field-test --machine {primed[0]} for these dreams' truth)"
+                        if len(primed) == 1 else "")
                 typer.echo(f"note: the dreams are primed on fillings of {', '.join(primed)}; "
-                           f"{field} ran on {machine}: the comparison mixes two machines (run "
-                           f"field-test --machine {primed[0]} for these dreams' truth)", err=True)
+                           f"{field} ran on {machine}: the comparison mixes two machines{hint}",
+                           err=True)
             rank = compare(doc["controllers"], truth["controllers"])
             typer.echo(
                 f"dream vs field Spearman: mass {rank['mass_spearman']:.2f}, time "

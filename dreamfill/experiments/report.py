@@ -136,7 +136,6 @@ def collect(preset, out: Path, runs, total_seconds: float) -> dict:
             rank[m] = compare(d["controllers"], t["controllers"])
             priming_sources[m] = Path(d["priming"]).name
             truth[m] = {"machine": t["config"]["machine"],
-                        "priming_machines": d.get("priming_machines"),
                         "controllers": {n: {k: r[k] for k in TRUTH_KEYS}
                                         for n, r in t["controllers"].items()}}  # fmt: skip
     wm = _read_json(out / "eval_wm" / "metrics.json") or {}
