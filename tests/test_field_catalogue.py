@@ -84,3 +84,38 @@ def test_cli_calibrate_writes_json_and_refuses_to_overwrite(tmp_path):
     assert "met" in run.stdout and "push-no-lift gets stuck" in run.stdout
     again = subprocess.run(cmd, capture_output=True, text=True)
     assert again.returncode == 2 and "--force" in again.stderr and "Traceback" not in again.stderr
+
+
+def test_constant_commands_hold_their_own_command_when_stepped_together():
+    """`constant:u/u/u` machines of different commands share one stacked carry and each still
+    receives its own command through the loading phase."""
+    import numpy as np
+
+    from dreamfill.field import simulate_cycles
+
+    names = ["constant:0.22/0.57/0.96", "constant:-0.1/0.8/0.5"]
+    ctrls = [make_controller(n) for n in names]
+    assert [c.name for c in ctrls] == names
+    recs, _ = simulate_cycles(MACHINES["L576"], ["gravel-0-64"] * 2, ctrls, seed=3)
+    for name, r in zip(names, recs, strict=True):
+        want = np.array([float(u) for u in name.split(":")[1].split("/")], dtype=np.float32)
+        loading = r.act[r.penetration_index : r.exit_index]
+        assert len(loading) > 10
+        np.testing.assert_array_equal(loading, np.tile(want, (len(loading), 1)))
+
+
+@pytest.mark.parametrize(
+    "name, words",
+    [("constant:0.2/0.5", "three numbers"), ("constant:a/b/c", "three numbers"),
+     ("constant:0/0/2", "within")],
+)  # fmt: skip
+def test_bad_constant_commands_are_named(name, words):
+    with pytest.raises(ConfigError, match=words):
+        make_controller(name)
+
+
+def test_field_and_dream_tests_take_a_constant_without_models():
+    from dreamfill.experiments.fieldtest import load_controllers
+
+    ctrls = load_controllers(("operator", "constant:0/0.5/1"), None, "op-a", 0)
+    assert ctrls["constant:0/0.5/1"].command.tolist() == [0.0, 0.5, 1.0]

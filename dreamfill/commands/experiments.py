@@ -51,7 +51,8 @@ def register(app: typer.Typer) -> None:
             typer.echo(
                 f"{name:>14}: mass {r['mass_mean']:6.0f} ± {r['mass_std']:4.0f} kg, time "
                 f"{r['time_mean']:5.2f} ± {r['time_std']:4.2f} s, {r['successes']}/{r['trials']} "
-                f"filled, |Δu| tilt {s['u_tilt']:.4f} lift {s['u_lift']:.4f}"
+                f"filled, return {r['return_mean']:.3f}, |Δu| tilt {s['u_tilt']:.4f} lift "
+                f"{s['u_lift']:.4f}"
             )
         typer.echo(f"wrote {out / 'results.json'}, fig14.png, fig15.png, fillings.csv")
 
@@ -92,7 +93,8 @@ def register(app: typer.Typer) -> None:
         for name, r in doc["controllers"].items():
             typer.echo(
                 f"{name:>14}: dream mass {r['mass_mean']:6.0f} kg, time {r['time_mean']:5.2f} s, "
-                f"{r['successes']}/{r['dreams']} filled, reward {r['reward_mean']:.3f}"
+                f"{r['successes']}/{r['dreams']} filled, reward {r['reward_mean']:.3f}, "
+                f"return {r['return_mean']:.3f}"
             )
         if field is not None:
             truth = json.loads(field.read_text())

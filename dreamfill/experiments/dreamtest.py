@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dreamfill.dream.drive import run_in_dream
+from dreamfill.dream.drive import discounted_return, run_in_dream
 from dreamfill.errors import UserError
 from dreamfill.experiments.fieldtest import MODEL_CONTROLLERS, OPERATOR, load_controllers
 from dreamfill.savedmodel import write_json_atomic
@@ -87,6 +87,7 @@ def summarize(run: dict, w1: float = TABLE1.w1) -> dict:
         "time_mean": float(run["time"].mean()),
         "time_std": float(run["time"].std()),
         "reward_mean": float(r.mean()),
+        "return_mean": float(discounted_return(run, w1).mean()),
         "runaways": int(run["runaway"].sum()),
     }
 

@@ -20,8 +20,17 @@ from pathlib import Path
 
 import numpy as np
 
+from dreamfill.dream.drive import discounted_return
 from dreamfill.errors import CheckpointError, ConfigError, UserError
-from dreamfill.field import OPERATORS, Machine, Material, concat_piles, make_controller, make_piles
+from dreamfill.field import (
+    CONSTANT,
+    OPERATORS,
+    Machine,
+    Material,
+    concat_piles,
+    make_controller,
+    make_piles,
+)
 from dreamfill.field.optimum import resolve_machine, resolve_material
 from dreamfill.savedmodel import csv_text, write_json_atomic, write_text_atomic
 from dreamfill.signals import ACTIONS, DT
@@ -38,8 +47,9 @@ class FieldTestConfig:
     """A field test on one material."""
 
     controllers: tuple[str, ...] = (OPERATOR, *MODEL_CONTROLLERS)
-    """Controller names: `operator`, a field operator (`op-a` …, `random`, `push-no-lift`) or a
-    model in the models directory (`baseline`, `baseline_rl`, `wm_controller`, …)."""
+    """Controller names: `operator`, a field operator (`op-a` …, `random`, `push-no-lift`), a
+    constant command (`constant:u_tilt/u_lift/u_throttle`) or a model in the models directory
+    (`baseline`, `baseline_rl`, `wm_controller`, …)."""
     trials: int = 10
     """Fillings per controller (the paper: 10)."""
     material: str = "gravel-0-64"
@@ -60,13 +70,13 @@ def load_controllers(names: tuple[str, ...], models: Path | None, operator: str,
         raise UserError("--controllers: expected at least one controller name")
     out = {}
     for name in names:
-        if name == OPERATOR or name in OPERATORS or name in SCRIPTED:
+        if name == OPERATOR or name in OPERATORS or name in SCRIPTED or name.startswith(CONSTANT):
             out[name] = make_controller(operator if name == OPERATOR else name, seed)
             continue
         if models is None:
             raise UserError(
                 f"--controllers {name}: a trained controller needs --models DIR/models "
-                f"(or name one of {[OPERATOR, *OPERATORS, *SCRIPTED]})"
+                f"(or name one of {[OPERATOR, *OPERATORS, *SCRIPTED]} or {CONSTANT}u/u/u)"
             )
         if not (Path(models) / name).exists():
             known = sorted(p.name for p in Path(models).iterdir()) if Path(models).is_dir() else []
@@ -107,8 +117,11 @@ def smoothness(act: list[np.ndarray]) -> dict[str, float]:
 
 
 def summarize(result) -> dict:
-    """Mass, time (mean, std), successes, smoothness of one controller's field fillings."""
+    """Mass, time (mean, std), successes, return under PPO's objective (Eq. 14 discounted by γ
+    per 225 ms of loading, `dream.drive.discounted_return`), smoothness of one controller's
+    field fillings."""
     ok = result.success
+    run = {"mass": np.asarray(result.mass), "time": np.asarray(result.loading_time), "filled": ok}
     return {
         "trials": len(result.outcome),
         "successes": int(ok.sum()),
@@ -116,6 +129,7 @@ def summarize(result) -> dict:
         "mass_std": float(np.std(result.mass)),
         "time_mean": float(np.mean(result.loading_time)),
         "time_std": float(np.std(result.loading_time)),
+        "return_mean": float(discounted_return(run).mean()),
         "outcomes": {o: result.outcome.count(o) for o in sorted(set(result.outcome))},
         "smoothness": smoothness(result.act),
         "mass": [float(m) for m in result.mass],

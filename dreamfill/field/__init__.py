@@ -21,14 +21,15 @@ after the exit, ±1–2 %), `loading_time` [s], `outcome` ("filled", "stuck", "t
 `success`, `material`, `pile_id`, `controller`, `peak_f_lift`, `peak_f_tilt` [kN].
 
 Controllers: `OPERATORS` (name → OperatorParams; six experts over three strategies, `.site`
-says where they work), `make_controller(name, seed)` for an expert, "random" or "push-no-lift",
-and `Replay(commands)` for recorded command sequences. They are on the one controller
-interface (`dreamfill.controller`): `initial(n)` starts n fillings, `act(carry, obs) ->
-(carry, action)`. A filling's random stream is (seed, filling number), so reusing a controller
-for the next filling gives a different, reproducible one. `simulate_cycles` drives any
-controller of that interface; the scripted operators also get `view`, how full the bucket looks
-(a human operator's eyes, not a sensor signal: the weight is never an observation); without it
-(through the runtime, in `FieldEnv`) they finish on boom angle or time only.
+says where they work), `make_controller(name, seed)` for an expert, "random", "push-no-lift" or
+a constant command ("constant:0.22/0.57/0.96", `Constant`), and `Replay(commands)` for
+recorded command sequences. They are on the one controller interface (`dreamfill.controller`):
+`initial(n)` starts n fillings, `act(carry, obs) -> (carry, action)`. A filling's random
+stream is (seed, filling number), so reusing a controller for the next filling gives a
+different, reproducible one. `simulate_cycles` drives any controller of that interface; the
+scripted operators also get `view`, how full the bucket looks (a human operator's eyes, not a
+sensor signal: the weight is never an observation); without it (through the runtime, in
+`FieldEnv`) they finish on boom angle or time only.
 
 Seeds: `seed` is an int (machine i uses child i of SeedSequence(seed)) or one seed per machine;
 `seed_sequences(s, n)[i]` as a one-element list reproduces machine i of a batch exactly.
@@ -47,8 +48,10 @@ from dreamfill.field.env import FieldEnv
 from dreamfill.field.machines import MACHINES, Machine
 from dreamfill.field.materials import MATERIALS, Material
 from dreamfill.field.operators import (
+    CONSTANT,
     OPERATORS,
     REFERENCE_POLICIES,
+    Constant,
     Controller,
     Operator,
     OperatorParams,
@@ -69,11 +72,13 @@ the face sliding onto the bucket's content, rock rolling back down the face; 2.2
 position and angles)."""
 
 __all__ = [
+    "CONSTANT",
     "FIELD_VERSION",
     "MACHINES",
     "MATERIALS",
     "OPERATORS",
     "REFERENCE_POLICIES",
+    "Constant",
     "Controller",
     "CycleRecord",
     "Field",

@@ -1,5 +1,5 @@
 """Controllers that drive the loading phase on the field: scripted expert operators, `random`,
-`push-no-lift`, and `Replay` of recorded commands.
+`push-no-lift`, a `Constant` command, and `Replay` of recorded commands.
 
 Each is on the one controller interface (`dreamfill.controller`): `initial(n)` starts n
 fillings, `act(carry, obs) -> (carry, action)` steps them as array operations (signal units,
@@ -524,18 +524,59 @@ class RandomPolicy(Controller):
         return RandomCarry(carry.k + 1, u, rng), u.copy()
 
 
-class PushNoLift(Controller):
+CONSTANT = "constant:"
+"""Name prefix of a constant command: `constant:u_tilt/u_lift/u_throttle`, e.g.
+`constant:0.22/0.57/0.96` (what the field, or a dream, makes of one command held throughout)."""
+
+
+class Constant(Controller):
+    """One command (u_tilt, u_lift, u_throttle) held through the loading phase."""
+
+    def __init__(self, command: Sequence[float], seed: int = 0, name: str | None = None) -> None:
+        super().__init__(seed)
+        self.command = np.asarray(command, dtype=np.float32)
+        if self.command.shape != (3,) or not (
+            np.all(self.command >= ACT_LOW) and np.all(self.command <= ACT_HIGH)
+        ):
+            raise ConfigError(
+                f"constant command {list(map(float, np.ravel(command)))}: expected "
+                f"(u_tilt, u_lift, u_throttle) within {ACT_LOW.tolist()} … {ACT_HIGH.tolist()}"
+            )
+        self.name = name or CONSTANT + "/".join(f"{u:g}" for u in self.command)
+
+    def initial(self, n: int) -> np.ndarray:
+        """The command of each filling [n, 3]: carried, so that constants of other commands
+        stack and step together."""
+        self._seedseqs(n)
+        return np.tile(self.command, (n, 1))
+
+    def act(self, carry: np.ndarray, obs: np.ndarray, view: np.ndarray | None = None):
+        return carry, carry.copy()
+
+
+class PushNoLift(Constant):
     """The `push-no-lift` reference policy: full throttle, bucket flat, never lifts or tilts
     (until stuck)."""
 
     name = "push-no-lift"
 
-    def initial(self, n: int) -> np.ndarray:
-        self._seedseqs(n)
-        return np.zeros(n, dtype=np.int64)
+    def __init__(self, seed: int = 0) -> None:
+        super().__init__((0.0, 0.0, 1.0), seed, name="push-no-lift")
 
-    def act(self, carry: np.ndarray, obs: np.ndarray, view: np.ndarray | None = None):
-        return carry + 1, np.tile(np.array([0.0, 0.0, 1.0], dtype=np.float32), (len(carry), 1))
+
+def parse_constant(name: str, seed: int = 0) -> Constant:
+    """`constant:u_tilt/u_lift/u_throttle` → a `Constant` (a ConfigError names the form)."""
+    parts = name[len(CONSTANT) :].split("/")
+    try:
+        command = [float(p) for p in parts]
+    except ValueError:
+        command = []
+    if len(command) != 3:
+        raise ConfigError(
+            f"controller {name!r}: expected {CONSTANT}u_tilt/u_lift/u_throttle, three numbers "
+            "separated by '/', e.g. constant:0.22/0.57/0.96"
+        )
+    return Constant(command, seed)
 
 
 class ReplayCarry(NamedTuple):
@@ -586,7 +627,8 @@ class Replay(Controller):
 
 
 def make_controller(name: str, seed: int = 0, **overrides: float) -> Controller:
-    """A controller by name: an expert of OPERATORS, `random` or `push-no-lift`.
+    """A controller by name: an expert of OPERATORS, `random`, `push-no-lift` or a constant
+    command `constant:u_tilt/u_lift/u_throttle`.
 
     `overrides` replace operator parameters (e.g. `finish_lift=18`) for experiments.
     """
@@ -594,6 +636,8 @@ def make_controller(name: str, seed: int = 0, **overrides: float) -> Controller:
         return RandomPolicy(seed)
     if name == "push-no-lift":
         return PushNoLift(seed)
+    if name.startswith(CONSTANT):
+        return parse_constant(name, seed)
     if name not in OPERATORS:
         raise ConfigError(
             f"unknown controller {name!r}; expected one of {[*OPERATORS, *REFERENCE_POLICIES]}"
