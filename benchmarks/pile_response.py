@@ -40,6 +40,7 @@ import polars as pl
 import torch
 
 from dreamfill.dataset import Sequences
+from dreamfill.errors import CheckpointError
 from dreamfill.signals import ACTIONS, DT, OBSERVATIONS
 from dreamfill.table1 import KAPPA
 from dreamfill.worldmodel.checkpoint import load_checkpoint, world_members
@@ -128,7 +129,7 @@ def closed_loop(world, models: Path, fills: pl.DataFrame, machine: str, material
     mat, mach = resolve_material(material), resolve_machine(machine)
     states = pile_states(mat, mach, trials, make_controller("op-a", seed), seed)
     out = {}
-    for cname in names:
+    for cname in names:  # a fresh controller for each: the streams `dream-test`, `field-test` use
         dream = run_in_dream(load_controllers((cname,), models, "op-a", seed)[cname], dreamer,
                              picks, seed)  # fmt: skip
         field = run_fillings(load_controllers((cname,), models, "op-a", seed)[cname], mach,
@@ -157,7 +158,7 @@ def main() -> None:
     p.add_argument(
         "--world-model",
         type=Path,
-        help="a world model checkpoint to dream in instead (another recipe)",
+        help="a world model (a checkpoint or an ensemble; --member picks) instead of the run's",
     )
     p.add_argument("--controllers", default="operator,wm_controller")
     p.add_argument("--dreams", type=int, default=32, help="dreams per controller and pile")
@@ -170,14 +171,15 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     models = args.run / "models"
-    if args.world_model:
-        world = args.world_model
-    else:
-        members = world_members(models / "world_model")
-        if not 0 <= args.member < len(members):
-            p.error(f"--member {args.member}: {models}/world_model has {len(members)} member(s)")
-        world = Path(members[args.member])
-    ckpt = load_checkpoint(world)
+    source = args.world_model or models / "world_model"
+    members = world_members(source)
+    if not 0 <= args.member < len(members):
+        p.error(f"--member {args.member}: {source} has {len(members)} member(s)")
+    world = Path(members[args.member])
+    try:
+        ckpt = load_checkpoint(world)
+    except CheckpointError as err:
+        p.error(str(err))
     piles = piles_of(args.run, args.min_fills)
     if len(piles) < 3:
         p.error(f"{args.run}/data: {len(piles)} piles of >= {args.min_fills} fillings; need 3")

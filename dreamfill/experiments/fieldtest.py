@@ -25,6 +25,7 @@ from dreamfill.errors import CheckpointError, ConfigError, UserError
 from dreamfill.field import (
     CONSTANT,
     OPERATORS,
+    REFERENCE_POLICIES,
     Machine,
     Material,
     concat_piles,
@@ -39,7 +40,8 @@ OPERATOR = "operator"
 """Controller name of the expert operator (`FieldTestConfig.operator` says which)."""
 MODEL_CONTROLLERS = ("baseline", "baseline_rl", "wm_controller")
 """Controllers found by name in a models directory (`DIR/models/<name>/`)."""
-SCRIPTED = ("random", "push-no-lift")
+SCRIPTED = REFERENCE_POLICIES
+"""The field's reference policies, by name (`random`, `push-no-lift`)."""
 
 
 @dataclass(frozen=True)

@@ -558,8 +558,6 @@ class PushNoLift(Constant):
     """The `push-no-lift` reference policy: full throttle, bucket flat, never lifts or tilts
     (until stuck)."""
 
-    name = "push-no-lift"
-
     def __init__(self, seed: int = 0) -> None:
         super().__init__((0.0, 0.0, 1.0), seed, name="push-no-lift")
 
