@@ -13,14 +13,19 @@ The figure of merit is the slope of the dream's per-pile mean on the truth's, ac
     each filling: what the priming has told the model;
   - m̂ at the filling's last sample after running free from there under the recorded commands
     (`eval-wm`'s h = dream at that priming share);
+  - each signal's mean over that free run (10 % primed) against the truth's over the same
+    samples: which signal forgets the pile;
   - m̂ at the last sample given every true sample (`eval-wm`'s h = 1): the mass head alone.
-- **Closed loop, the dream test against the field test** (`--controllers`, κ = KAPPA): each
+- **Closed loop, the dream test against the field test** (`--controllers`, `--kappa`, by
+  default Table 1's κ as the dream test): each
   controller in dreams primed on the pile's fillings (as `dream-test`), and on the field's
   piles of that material dug by that machine (as `field-test`, `--trials` fillings), with the
   mass head's reading of those field fillings (h = 1 on the field's own samples: the mass head
-  alone, without the dream's free run). Across piles as above, and within a pile: the first
-  controller's mass minus each other's, dream and mass head against the field (a dream that
-  weighs every way of filling alike rewards the quickest).
+  alone, without the dream's free run), and each signal's mean over the dreamt samples against
+  the field's over its fillings after their first 10 %, and its last sample against the
+  field's. Across piles as above, and within a
+  pile: the first controller's mass minus each other's, dream and mass head against the field
+  (a dream that weighs every way of filling alike rewards the quickest).
 
     python benchmarks/pile_response.py --run runs/demo [--member 0 | --world-model DIR]
         [--json out.json]
@@ -41,7 +46,7 @@ import torch
 
 from dreamfill.dataset import Sequences
 from dreamfill.errors import CheckpointError
-from dreamfill.signals import ACTIONS, DT, OBSERVATIONS
+from dreamfill.signals import ACTIONS, DT, OBSERVATIONS, prime_length
 from dreamfill.table1 import KAPPA
 from dreamfill.worldmodel.checkpoint import load_checkpoint, world_members
 from dreamfill.worldmodel.evaluate import horizon_rollout, scorable
@@ -83,8 +88,15 @@ def open_loop(model, norm, fills: pl.DataFrame, shares: tuple[float, ...] = SHAR
         _, _, x_last, mix = roll.prime(batch.inputs[:, : int(primed.max())], primed)
         m_primed = roll.first(x_last, mix, None, None)[1]
         out["primed"][str(share)] = float(norm.decode_mass(m_primed).mean())
-        _, mass = horizon_rollout(roll, batch, seqs.lengths, ("dream",), None, primed)
+        pred, mass = horizon_rollout(roll, batch, seqs.lengths, ("dream",), None, primed)
         out["dream"][str(share)] = float(norm.decode_mass(mass).mean())
+        if share == shares[0]:  # each signal's mean over the free run, dream and truth
+            steps = torch.arange(batch.mask.shape[1])[None, :]
+            free = (batch.mask & (steps >= torch.from_numpy(primed)[:, None] - 1)).float()
+            means = [(norm.decode_obs(x) * free[..., None]).sum(1) / free.sum(1)[:, None]
+                     for x in (pred, batch.target_x)]  # fmt: skip
+            out["signals"] = {s: [float(m[:, j].mean()) for m in means]
+                              for j, s in enumerate(OBSERVATIONS)}  # fmt: skip
     _, mass = horizon_rollout(roll, batch, seqs.lengths, ("1",))
     out["h1"] = float(norm.decode_mass(mass).mean())
     return out
@@ -112,7 +124,8 @@ def mass_head(model, norm, fills: pl.DataFrame) -> float:
 
 
 def closed_loop(world, models: Path, fills: pl.DataFrame, machine: str, material: str,
-                names: tuple[str, ...], dreams: int, trials: int, seed: int) -> dict:  # fmt: skip
+                names: tuple[str, ...], dreams: int, trials: int, seed: int,
+                kappa: float = KAPPA) -> dict:  # fmt: skip
     """{controller: {"dream": (mass, time), "field": (mass, time), "head": m̂}}: means [kg,
     s]; "head" is the mass head's reading of the field's own fillings (h = 1)."""
     from dreamfill.agents.fieldrun import run_fillings
@@ -124,7 +137,7 @@ def closed_loop(world, models: Path, fills: pl.DataFrame, machine: str, material
     from dreamfill.field.optimum import resolve_machine, resolve_material
 
     worlds, norm, name = load_world(world, device="cpu")
-    dreamer = Dreamer(worlds, norm, build_priming_set(fills, norm), KAPPA, name)
+    dreamer = Dreamer(worlds, norm, build_priming_set(fills, norm), kappa, name)
     picks = np.random.default_rng([seed, 0xD7]).integers(len(dreamer.priming), size=dreams)
     mat, mach = resolve_material(material), resolve_machine(machine)
     states = pile_states(mat, mach, trials, make_controller("op-a", seed), seed)
@@ -134,11 +147,17 @@ def closed_loop(world, models: Path, fills: pl.DataFrame, machine: str, material
                              picks, seed)  # fmt: skip
         field = run_fillings(load_controllers((cname,), models, "op-a", seed)[cname], mach,
                              states, seed=np.random.SeedSequence([seed, 0xF7]))  # fmt: skip
+        field_obs = np.mean([o[prime_length(len(o)):].mean(0) for o in field.obs], axis=0)
+        field_last = np.mean([o[-1] for o in field.obs], axis=0)
         out[cname] = {"dream": [float(dream["mass"].mean()), float(dream["time"].mean())],
                       "field": [float(np.mean(field.mass)), float(np.mean(field.loading_time))],
                       "head": mass_head(worlds[0], norm, as_fills(field)),
                       "dream_filled": int(dream["filled"].sum()),
-                      "field_filled": int(field.success.sum())}  # fmt: skip
+                      "field_filled": int(field.success.sum()),
+                      "signals": {s: [float(dream["obs_mean"][:, j].mean()), float(field_obs[j])]
+                                  for j, s in enumerate(OBSERVATIONS)},
+                      "last": {s: [float(dream["obs_last"][:, j].mean()), float(field_last[j])]
+                               for j, s in enumerate(OBSERVATIONS)}}  # fmt: skip
     return out
 
 
@@ -165,6 +184,8 @@ def main() -> None:
     p.add_argument("--trials", type=int, default=10, help="field fillings per controller and pile")
     p.add_argument("--min-fills", type=int, default=30, help="smallest pile compared")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--kappa", type=float, default=KAPPA,
+                   help="the closed loop's dream temperature (0: the mixtures' means)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", type=Path)
     p.add_argument("--figure", type=Path)
@@ -189,11 +210,12 @@ def main() -> None:
         key = f"{machine}/{material}"
         rows[key] = {"open_loop": open_loop(ckpt.model, ckpt.normalizer, fills),
                      "closed_loop": closed_loop(world, models, fills, machine, material, names,
-                                                args.dreams, args.trials, args.seed)}  # fmt: skip
+                                                args.dreams, args.trials, args.seed,
+                                                args.kappa)}  # fmt: skip
         show_row(key, rows[key])
     summary = summarize(rows, names)
     show_summary(summary)
-    doc = {"run": str(args.run), "world_model": str(world), "kappa_closed_loop": KAPPA,
+    doc = {"run": str(args.run), "world_model": str(world), "kappa_closed_loop": args.kappa,
            "piles": rows, "summary": summary}  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps(doc, indent=1))
@@ -210,11 +232,19 @@ def summarize(rows: dict, names: tuple[str, ...]) -> dict:
     for share in SHARES:
         out[f"primed {share:.0%}"] = fit(rec, [o["primed"][str(share)] for o in ol])
         out[f"dream {share:.0%}"] = fit(rec, [o["dream"][str(share)] for o in ol])
+    for s in OBSERVATIONS:  # the free run's mean of each signal, dream on truth
+        out[f"dream {SHARES[0]:.0%}, mean {s}"] = fit([o["signals"][s][1] for o in ol],
+                                                     [o["signals"][s][0] for o in ol])  # fmt: skip
     for n in names:
         cl = [r["closed_loop"][n] for r in rows.values()]
         for j, what in enumerate(("mass", "time")):
             out[f"{n} {what}"] = fit([c["field"][j] for c in cl], [c["dream"][j] for c in cl])
         out[f"{n} mass head"] = fit([c["field"][0] for c in cl], [c["head"] for c in cl])
+        for s in OBSERVATIONS:
+            for key in ("signals", "last"):
+                label = "mean" if key == "signals" else "last"
+                out[f"{n} {label} {s}"] = fit([c[key][s][1] for c in cl],
+                                              [c[key][s][0] for c in cl])  # fmt: skip
     # the contrast between controllers on one pile: names[0]'s mass minus each other's
     readings = {"dream": lambda c: c["dream"][0], "head": lambda c: c["head"]}
     first = [r["closed_loop"][names[0]] for r in rows.values()]

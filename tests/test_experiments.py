@@ -245,7 +245,7 @@ def test_dream_test_takes_each_dream_where_it_ends(tiny):
     alone = [run_in_dream(ctrl, dreamer, fills[i : i + 1], 0) for i in range(len(fills))]
     after_priming = together["time"] - priming.lengths[fills] * 0.015
     assert np.ptp(after_priming) > 0.1  # they end apart (the old code gave them one end)
-    for key in ("time", "mass", "filled"):
+    for key in ("time", "mass", "filled", "obs_mean", "obs_last"):  # x̂ read ends with each
         np.testing.assert_allclose(together[key], [a[key][0] for a in alone], rtol=1e-4)
 
 

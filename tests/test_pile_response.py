@@ -37,6 +37,25 @@ def test_priming_on_the_whole_filling_reads_the_teacher_forced_mass(residual):
     assert abs(short["dream"]["0.1"] - short["h1"]) > 1e-3 * abs(short["h1"])
 
 
+def test_the_free_runs_signal_means_are_read_over_the_free_samples():
+    """The truth's side of the per-signal means is each filling's recorded samples after its
+    priming (from the table itself), averaged over fillings; the dream's side differs."""
+    import numpy as np
+
+    from dreamfill.signals import OBSERVATIONS
+
+    fills = synthetic_fills(6, seed=2)
+    model = random_model(hidden=16, seed=3, residual=False)
+    got = pr.open_loop(model, Normalizer.fit(fills), fills, shares=(0.1,))["signals"]
+    for s in OBSERVATIONS:
+        per_fill = []
+        for _, part in fills.sort("t").group_by("fill_id", maintain_order=True):
+            x = part[s].to_numpy()
+            per_fill.append(x[min(max(1, int(len(x) * 0.1)), len(x) - 1) :].mean())
+        assert got[s][1] == pytest.approx(float(np.mean(per_fill)), rel=1e-4, abs=1e-4)
+    assert any(abs(d - t) > 1e-3 * (abs(t) + 1) for d, t in got.values())
+
+
 def test_piles_are_machine_and_material_pairs_over_the_runs_sets(tmp_path):
     """One pile per (machine, material) across fills and validation; small piles left out."""
     data = tmp_path / "data"

@@ -303,6 +303,24 @@ def test_multi_step_loss_trains_on_free_runs_and_resumes_exactly(fills, tmp_path
         TrainConfig(multi_step=-1)
 
 
+def test_multi_step_loss_on_draws_is_seeded(fills):
+    """With κ > 0 the free runs feed back draws: the same seed gives the same loss, another
+    seed another, and neither is the loss of the means fed back."""
+    from dreamfill.dataset import Normalizer, ObsCoding, Sequences
+    from dreamfill.worldmodel.train import multi_step_nll
+
+    torch.manual_seed(0)
+    model = WorldModel(TINY)
+    batch = Sequences(fills, Normalizer.fit(fills)).batch(list(range(8)))
+    a, _ = multi_step_nll(model, batch, ObsCoding(None), 8, seed=3, kappa=1.1)
+    b, _ = multi_step_nll(model, batch, ObsCoding(None), 8, seed=3, kappa=1.1)
+    c, _ = multi_step_nll(model, batch, ObsCoding(None), 8, seed=4, kappa=1.1)
+    mean, _ = multi_step_nll(model, batch, ObsCoding(None), 8, seed=3)
+    assert a.item() == b.item() and a.item() != c.item() and a.item() != mean.item()
+    with pytest.raises(ConfigError, match="multi_step_kappa"):
+        TrainConfig(multi_step_kappa=-0.1)
+
+
 def test_dream_mass_loss_changes_training_and_resumes_exactly(fills, tmp_path):
     _changes_training_and_resumes_exactly(fills, tmp_path, dream_mass=1.0)
     with pytest.raises(ConfigError, match="dream_mass"):
@@ -349,3 +367,27 @@ def test_dream_final_states_are_the_free_run_the_dream_makes(fills):
     whole = dream_mass_nll(model, DreamStates(*(v[rows] for v in got)), b, coding, 0)
     tail = dream_mass_nll(model, DreamStates(*(v[rows] for v in early)), b, coding, 30)
     torch.testing.assert_close(tail, whole, atol=1e-4, rtol=1e-4)
+
+
+def test_dream_final_states_on_draws_are_seeded_and_held_to_the_range(fills):
+    """With κ > 0 the free runs feed back draws: the same seed gives the same states, another
+    seed others, neither the means' states; x̂ is held to the bounds given."""
+    from dreamfill.dataset import Normalizer, Sequences
+    from dreamfill.worldmodel.train import dream_final_states
+
+    torch.manual_seed(0)
+    model = WorldModel(TINY).eval()
+    norm = Normalizer.fit(fills)
+    seqs = Sequences(fills, norm, keep_raw=False)
+    coding = norm.obs_coding(False, torch.device("cpu"))
+    cpu = torch.device("cpu")
+    bounds = (torch.full((6,), -0.5), torch.full((6,), 0.5))
+    a = dream_final_states(model, seqs, coding, cpu, kappa=1.1, seed=1, bounds=bounds, back=3)
+    b = dream_final_states(model, seqs, coding, cpu, kappa=1.1, seed=1, bounds=bounds, back=3)
+    c = dream_final_states(model, seqs, coding, cpu, kappa=1.1, seed=2, bounds=bounds, back=3)
+    mean = dream_final_states(model, seqs, coding, cpu, back=3)
+    assert torch.equal(a.h, b.h) and not torch.equal(a.h, c.h) and not torch.equal(a.h, mean.h)
+    free = dream_final_states(model, seqs, coding, cpu, kappa=1.1, seed=1, back=3)
+    assert a.x.abs().max() <= 0.5 < free.x.abs().max()
+    with pytest.raises(ConfigError, match="dream_mass_kappa"):
+        TrainConfig(dream_mass_kappa=-1.0)

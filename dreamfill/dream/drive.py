@@ -24,7 +24,9 @@ def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int,
     """One controller on the dreams primed on `fills`: mass [kg], time [s], filled and
     runaway (x̂ reached a limit of the sensors' range, `signals.OBS_LOW`/`OBS_HIGH`, before
     the dream ended: at best a saturated sensor, more often the world model past what it
-    knows; the dream holds x̂ there, `worldmodel.rollout`), per dream.
+    knows; the dream holds x̂ there, `worldmodel.rollout`), per dream; and obs_mean [n, 6],
+    each dream's mean of every signal (signal units) over the x̂ the controller read from it,
+    from the first free one until the dream ended, and obs_last [n, 6], the last of them.
 
     `members`: the ensemble member each dream follows (default: member 0)."""
     n = len(fills)
@@ -52,9 +54,13 @@ def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int,
     mass = np.zeros(n)
     steps = np.zeros(n, dtype=np.int64)
     runaway = np.zeros(n, dtype=bool)
+    obs_sum, read, obs_last = np.zeros((n, 6)), np.zeros(n), np.zeros((n, 6))
     for _ in range(K_MAX):
         obs = norm.decode_obs(dream.x).cpu().numpy().astype(np.float32)
         runaway |= ~done & ((obs <= OBS_LOW) | (obs >= OBS_HIGH)).any(axis=1)
+        obs_sum[~done] += obs[~done]
+        read += ~done
+        obs_last[~done] = obs[~done]
         carry, action = controller.act(carry, obs)
         action = np.asarray(action.detach().cpu() if hasattr(action, "detach") else action)
         change = decides(k, n_entry, hold)
@@ -75,7 +81,8 @@ def run_in_dream(controller, dreamer, fills: np.ndarray, seed: int,
         if done.all():
             break
     return {"mass": mass, "time": steps.astype(np.float64) * DT, "filled": filled,
-            "runaway": runaway}  # fmt: skip
+            "runaway": runaway, "obs_mean": obs_sum / read[:, None],
+            "obs_last": obs_last}  # fmt: skip
 
 
 def discounted_return(run: dict, w1: float = TABLE1.w1, gamma: float = TABLE1.gamma) -> np.ndarray:

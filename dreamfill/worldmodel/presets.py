@@ -70,6 +70,13 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # dream-mass loss (dream_mass = 1). Validation h = dream mass MAPE 26.5 / 26.3 / 11.7 %
     # against 19.8 / 16.1 / 16.7 % without; the quick recipe's wm_controller (beside the
     # validated member) 5 419 kg in 3.32 s on gravel-0-64 against 6 487 kg in 19.4 s.
+    # Also tried (field 2.2, member 0's data, split and seed; README, "Between piles"): a
+    # free-running loss over whole fillings, multi_step = 300. Fed the means back, the dream's
+    # own draws threw it off (h = dream f_lift 2.38 of the std, mass MAPE 32.5 %); fed draws
+    # (multi_step_kappa = 1.1) its free-running signals were the best yet (0.38-1.09 of the
+    # std) but its m̂ became the training mean (counterfactual mass Spearman 0.04 against 0.68).
+    # And the dream's mass loss on sampled free runs (dream_mass = 1, dream_mass_kappa = 1.1):
+    # mass Spearman 0.34, and PPO in its dream filled 7 297 kg in 6.28 s on gravel-0-64.
     "dream": TrainConfig(batch_size=16, lr=3e-3, max_epochs=40, patience=6, mass_weight=100.0,
                          filter=False),  # fmt: skip
 }

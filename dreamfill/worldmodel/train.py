@@ -40,7 +40,7 @@ from dreamfill.dataset import (
     split_fills,
 )
 from dreamfill.errors import CheckpointError, ConfigError, UserError
-from dreamfill.signals import OBSERVATIONS, prime_length
+from dreamfill.signals import OBS_HIGH, OBS_LOW, OBSERVATIONS, prime_length
 from dreamfill.worldmodel.checkpoint import (
     BEST,
     LAST,
@@ -55,8 +55,10 @@ from dreamfill.worldmodel.model import (
     Mixture,
     ModelConfig,
     WorldModel,
+    draw_noise,
     marginal,
     mixture_log_prob,
+    sample_mixture,
 )
 from dreamfill.worldmodel.rollout import mixture_mean
 
@@ -105,6 +107,11 @@ class TrainConfig:
     is added to the loss. The state at the start point comes from teacher forcing (detached)."""
     multi_step_weight: float = 1.0
     """Weight of the multi-step NLL (per predicted value) against the teacher-forced one."""
+    multi_step_kappa: float = 0.0
+    """What the multi-step loss's free runs feed back: 0, the mixture mean; > 0, a draw of the
+    mixture at this temperature, as a dream draws (`sample_mixture`: the component chosen
+    without gradient, its Gaussian reparameterised, so the gradient flows through μ and σ),
+    so the model learns to run on its own noisy samples."""
     dream_mass: float = 0.0
     """Weight of the dream's mass loss (0: off, Eq. 10 only): every training filling is also
     run as the dream runs it — primed on its first 10 %, then free on the model's own mixture
@@ -113,6 +120,10 @@ class TrainConfig:
     (× mass_weight, gradient into the MDN head only). Eq. 10 teaches the mass head only on
     teacher-forced states, but a dream reads m̂ from its own free-running state at the exit;
     there the teacher-forced head guesses."""
+    dream_mass_kappa: float = 0.0
+    """What the dream's mass loss's free runs feed back: 0, the mixture means; > 0, draws at
+    this temperature (seeded by seed and epoch), held to the sensors' range, as a dream's
+    (the steps of `dream_mass_steps` still feed the means)."""
     dream_mass_steps: int = 0
     """Steps at the end of the dream's mass loss's free runs that carry the gradient into the
     LSTM (0: the MDN head only), so that the model learns to keep what entered the bucket in
@@ -139,8 +150,10 @@ class TrainConfig:
             "input_noise": self.input_noise >= 0,
             "multi_step": self.multi_step >= 0,
             "multi_step_weight": self.multi_step_weight >= 0,
+            "multi_step_kappa": self.multi_step_kappa >= 0,
             "dream_mass": self.dream_mass >= 0,
             "dream_mass_steps": self.dream_mass_steps >= 0,
+            "dream_mass_kappa": self.dream_mass_kappa >= 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -188,13 +201,15 @@ def sequence_nll(
 
 
 def multi_step_nll(
-    model: WorldModel, batch: Batch, coding: ObsCoding, steps: int, seed: int
-) -> tuple[torch.Tensor, int]:
+    model: WorldModel, batch: Batch, coding: ObsCoding, steps: int, seed: int,
+    kappa: float = 0.0,
+) -> tuple[torch.Tensor, int]:  # fmt: skip
     """Summed NLL of x over `steps` free-running steps from one random start per filling.
 
     The start t0 of each filling is drawn (seeded) in [prime_length, last − steps]; the state
     after reading the true inputs up to t0 comes from the LSTM (detached), then the model's
-    own mixture mean is fed back with the recorded commands and time. Returns (NLL sum,
+    own mixture mean (κ = 0) or a reparameterised draw at temperature κ (the noise seeded) is
+    fed back with the recorded commands and time. Returns (NLL sum,
     number of predicted x values); fillings shorter than the priming plus `steps` are left out.
     """
     n_steps = batch.mask.sum(1).cpu().numpy()  # model steps per filling (T − 1)
@@ -216,13 +231,17 @@ def multi_step_nll(
     idx = torch.arange(len(ok), device=inputs.device)
     x = inputs[idx, t0_t, :MASS_INDEX]  # the true x at the start
     nll = inputs.new_zeros(())
+    if kappa > 0:
+        gen = torch.Generator(device=inputs.device).manual_seed(seed)
+        u, eps = draw_noise((steps, len(ok)), MASS_INDEX, gen, inputs.device)
     for j in range(steps):
         step_in = torch.cat([x, inputs[idx, t0_t + j, MASS_INDEX:]], 1)
         mix, state = model.step(step_in, state)
         mix_x = marginal(Mixture(*(v.float() for v in mix)), slice(0, MASS_INDEX))
         target = coding.target(x, batch.target_x[rows][idx, t0_t + j])
         nll = nll - (mixture_log_prob(*mix_x, target) - coding.log_det()).sum()
-        x = coding.next_obs(x, mixture_mean(mix_x))
+        fed = mixture_mean(mix_x) if kappa == 0 else sample_mixture(mix_x, kappa, u[j], eps[j])
+        x = coding.next_obs(x, fed)
     return nll, len(ok) * steps * MASS_INDEX
 
 
@@ -241,12 +260,15 @@ class DreamStates(NamedTuple):
 @torch.no_grad()
 def dream_final_states(
     model: WorldModel, seqs: Sequences, coding: ObsCoding, device: torch.device,
-    chunk: int = 512, back: int = 0,
+    chunk: int = 512, back: int = 0, kappa: float = 0.0, seed: int = 0,
+    bounds: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> DreamStates:  # fmt: skip
     """Each filling's free run (the dream's: primed on its first 10 %, then on the model's own
-    mixture means with the recorded commands), stopped `back` steps before the state where it
-    reaches its last sample (back = 0: that state, the one a dream reads m̂ from at the exit;
-    `x` is then unused)."""
+    mixture means, or with κ > 0 its draws from a generator seeded by `seed`, with the
+    recorded commands), stopped `back` steps before the state where it reaches its last
+    sample (back = 0: that state, the one a dream reads m̂ from at the exit; `x` is then
+    unused). `bounds`: normalised (low, high) the fed x̂ is held to, as a dream holds it."""
+    gen = torch.Generator(device=device).manual_seed(seed) if kappa > 0 else None
     hs, cs, xs = [], [], []
     for start in range(0, len(seqs), chunk):
         batch = seqs.batch(np.arange(start, min(start + chunk, len(seqs)))).to(device)
@@ -263,9 +285,17 @@ def dream_final_states(
         prime = prime.to(device)
         end = inputs.shape[1] - 1
         for t in range(p0, int(stop.max()) + 2):
-            mean = mixture_mean(marginal(model.mixture(h), slice(0, MASS_INDEX)))
+            mix_x = marginal(model.mixture(h), slice(0, MASS_INDEX))
+            if gen is None:
+                fed = mixture_mean(mix_x)
+            else:
+                u, eps = draw_noise((len(x),), MASS_INDEX, gen, device)
+                fed = sample_mixture(mix_x, kappa, u, eps)
+            free = coding.next_obs(x, fed)
+            if bounds is not None:
+                free = free.clamp(*bounds)
             x = torch.where((t < prime)[:, None], inputs[:, min(t, end), :MASS_INDEX],
-                            coding.next_obs(x, mean))  # fmt: skip
+                            free)  # fmt: skip
             here = (t == stop + 1)[:, None]  # the state after reading stop, x̂ at stop + 1
             keep_x = torch.where(here, x, keep_x)
             if t > int(stop.max()):
@@ -570,6 +600,9 @@ def train(
         raise ConfigError(f"batch_size {config.batch_size} is smaller than {d.world} ranks")
 
     coding = normalizer.obs_coding(model_config.residual, dev)
+    # the sensors' range a dream holds x̂ to, for the dream's mass loss's sampled free runs
+    bounds = tuple(normalizer.encode_obs(torch.tensor(b, device=dev)).float()
+                   for b in (OBS_LOW, OBS_HIGH))  # fmt: skip
     torch.manual_seed(config.seed)
     model = WorldModel(model_config).to(dev)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
@@ -676,7 +709,11 @@ def train(
                 dream_final = DreamStates(*(v.to(dev) for v in resumed_dream_final))
             else:
                 back = config.dream_mass_steps
-                dream_final = dream_final_states(model, train_seqs, coding, dev, back=back)
+                dream_final = dream_final_states(
+                    model, train_seqs, coding, dev, back=back, kappa=config.dream_mass_kappa,
+                    seed=config.seed * 1_000_003 + epoch,
+                    bounds=bounds if config.dream_mass_kappa > 0 else None,
+                )
             resumed_dream_final = None
         if d.world > 1:  # every rank needs at least one filling of each batch
             batches = [b for b in batches if len(b) >= d.world]
@@ -701,7 +738,9 @@ def train(
             nll_x, nll_m, values = sequence_nll(mixture, batch, coding)
             if config.multi_step:
                 seed = (config.seed * 1_000_003 + loop["step"]) * 1_013 + d.rank
-                ms_nll, ms_values = multi_step_nll(model, batch, coding, config.multi_step, seed)
+                ms_nll, ms_values = multi_step_nll(
+                    model, batch, coding, config.multi_step, seed, config.multi_step_kappa
+                )
             if config.dream_mass:
                 rows = torch.as_tensor(index[d.rank :: d.world], device=dev)
                 start = DreamStates(*(v[rows] for v in dream_final))
