@@ -111,7 +111,8 @@ class TrainConfig:
     """What the multi-step loss's free runs feed back: 0, the mixture mean; > 0, a draw of the
     mixture at this temperature, as a dream draws (`sample_mixture`: the component chosen
     without gradient, its Gaussian reparameterised, so the gradient flows through μ and σ),
-    so the model learns to run on its own noisy samples."""
+    so the model learns to run on its own noisy samples. Unlike a dream's, these x̂ are not
+    held to the sensors' range: a clamp would cut the gradient where it holds."""
     dream_mass: float = 0.0
     """Weight of the dream's mass loss (0: off, Eq. 10 only): every training filling is also
     run as the dream runs it — primed on its first 10 %, then free on the model's own mixture
