@@ -190,6 +190,8 @@ def main() -> None:
     p.add_argument("--json", type=Path)
     p.add_argument("--figure", type=Path)
     args = p.parse_args()
+    if not (np.isfinite(args.kappa) and args.kappa >= 0):
+        p.error(f"--kappa {args.kappa}: the dream's temperature must be a finite number >= 0")
     torch.set_num_threads(args.threads)
     models = args.run / "models"
     source = args.world_model or models / "world_model"

@@ -24,6 +24,8 @@ from dreamfill.signals import (
     ACTIONS,
     FILTER_MAX_TIME,
     FILTER_MIN_MASS,
+    OBS_HIGH,
+    OBS_LOW,
     OBSERVATIONS,
     T_LOAD_MAX,
 )
@@ -109,6 +111,14 @@ class Normalizer:
     def decode_obs(self, x: torch.Tensor) -> torch.Tensor:
         """Normalised observations → signal units."""
         return x * self._t(self.obs_std, x) + self._t(self.obs_mean, x)
+
+    def obs_bounds(self, device: torch.device | str | None = None) -> tuple[torch.Tensor, ...]:
+        """The sensors' range (`signals.OBS_LOW`, `OBS_HIGH`) normalised: float32 (low, high)
+        [6] each, what a free run holds x̂ to."""
+        return tuple(
+            self.encode_obs(torch.as_tensor(bound, device=device)).float()
+            for bound in (OBS_LOW, OBS_HIGH)
+        )
 
     def encode_mass(self, m: torch.Tensor) -> torch.Tensor:
         """Mass [kg] → normalised."""

@@ -71,3 +71,18 @@ def test_piles_are_machine_and_material_pairs_over_the_runs_sets(tmp_path):
     sizes = {k: p["fill_id"].n_unique() for k, p in piles.items()}
     assert sizes == {("L576", "gravel"): 4, ("L576", "sand"): 4, ("validation", "sand"): 2}
     assert all(set(p["machine"].unique()) == {k[0]} for k, p in piles.items())
+
+
+@pytest.mark.parametrize("kappa", ["-0.5", "nan"])
+def test_a_bad_kappa_is_refused_before_any_work(tmp_path, kappa):
+    """A negative or NaN --kappa ends with a usage error naming it, not a traceback mid-run."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, str(_PATH), "--run", str(tmp_path), "--kappa", kappa],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 2
+    assert "--kappa" in out.stderr and ">= 0" in out.stderr
+    assert "Traceback" not in out.stderr

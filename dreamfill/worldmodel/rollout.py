@@ -31,7 +31,6 @@ from torch.nn.utils.rnn import pack_padded_sequence
 
 from dreamfill.dataset import Normalizer
 from dreamfill.errors import ConfigError
-from dreamfill.signals import OBS_HIGH, OBS_LOW
 from dreamfill.worldmodel.model import (
     MASS_INDEX,
     N_INPUTS,
@@ -205,10 +204,7 @@ class Rollout:
             self.gates = GateLinear(weight, bias, PRECISIONS[precision])
         self._cell = cell or lstm_gates
         self._coding = normalizer.obs_coding(model.config.residual, self.device)
-        self._range = tuple(
-            normalizer.encode_obs(torch.as_tensor(bound, device=self.device)).float()
-            for bound in (OBS_LOW, OBS_HIGH)
-        )
+        self._range = normalizer.obs_bounds(self.device)
 
     # --- priming ---------------------------------------------------------------------------
 

@@ -40,7 +40,7 @@ from dreamfill.dataset import (
     split_fills,
 )
 from dreamfill.errors import CheckpointError, ConfigError, UserError
-from dreamfill.signals import OBS_HIGH, OBS_LOW, OBSERVATIONS, prime_length
+from dreamfill.signals import OBSERVATIONS, prime_length
 from dreamfill.worldmodel.checkpoint import (
     BEST,
     LAST,
@@ -601,9 +601,6 @@ def train(
         raise ConfigError(f"batch_size {config.batch_size} is smaller than {d.world} ranks")
 
     coding = normalizer.obs_coding(model_config.residual, dev)
-    # the sensors' range a dream holds x̂ to, for the dream's mass loss's sampled free runs
-    bounds = tuple(normalizer.encode_obs(torch.tensor(b, device=dev)).float()
-                   for b in (OBS_LOW, OBS_HIGH))  # fmt: skip
     torch.manual_seed(config.seed)
     model = WorldModel(model_config).to(dev)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
@@ -713,7 +710,7 @@ def train(
                 dream_final = dream_final_states(
                     model, train_seqs, coding, dev, back=back, kappa=config.dream_mass_kappa,
                     seed=config.seed * 1_000_003 + epoch,
-                    bounds=bounds if config.dream_mass_kappa > 0 else None,
+                    bounds=normalizer.obs_bounds(dev) if config.dream_mass_kappa > 0 else None,
                 )
             resumed_dream_final = None
         if d.world > 1:  # every rank needs at least one filling of each batch
