@@ -505,27 +505,35 @@ def test_table1_drives_sb3_ppo(fills, norm):
 @pytest.mark.slow
 @pytest.mark.parametrize("residual", [False, True])
 def test_compiled_dream_equals_eager(fills, norm, residual):
-    """torch.compile of the head and sampling changes no number (slow: it compiles)."""
-    out = []
+    """An agent step's model steps compiled whole give the eager numbers, the dreams' ends and
+    the freezing of ended dreams included (slow: it compiles)."""
+    out, ends = [], []
     for compile in (False, True):
         model = random_model(hidden=32, residual=residual)
         env = BatchedDreamEnv(3, model, fills, normalizer=norm, seed=4, compile=compile)
-        obs = [env.reset()]
-        for _ in range(4):
-            obs.append(env.step(np.tile([0.3, 0.1, 0.6], (3, 1)))[0])
+        obs, dones = [env.reset()], []
+        for _ in range(110):  # past the time limit: every dream has ended once
+            o, _, done, _ = env.step(np.tile([0.3, 0.1, 0.6], (3, 1)))
+            obs.append(o)
+            dones.append(done)
         out.append(np.stack(obs))
-    assert np.abs(out[0] - out[1]).max() < 1e-5
-    # The fused C++ cell itself, float32 and bfloat16 gates, against the eager equations.
-    from dreamfill.dream.kernels import fused_lstm_cell
-    from dreamfill.worldmodel.rollout import lstm_gates
+        ends.append(np.stack(dones))
+    assert ends[0].any(), "no dream ended: the freezing was not exercised"
+    assert np.array_equal(ends[0], ends[1])
+    assert np.abs(out[0] - out[1]).max() < 1e-4  # float rounding, over 1 650 model steps
 
-    gen = torch.Generator().manual_seed(0)
-    gates, c = 3 * torch.randn(64, 4 * 32, generator=gen), 3 * torch.randn(64, 32, generator=gen)
-    for g in (gates, gates.bfloat16()):
-        h_ref, h = torch.empty(64, 32), torch.empty(64, 32)
-        c_ref = lstm_gates(g.float().clone(), c, h_ref)  # it works in place
-        c_new = fused_lstm_cell()(g, c, h)
-        assert torch.allclose(c_new, c_ref, atol=5e-6) and torch.allclose(h, h_ref, atol=2e-6)
+
+def test_a_compiled_dream_without_a_cpp_compiler_is_refused_up_front(fills, norm, monkeypatch):
+    """compile=True on CPU checks for inductor's C++ compiler before any dream is built."""
+    from torch._inductor import cpp_builder
+
+    def missing() -> str:
+        raise RuntimeError("No working C++ compiler found")
+
+    monkeypatch.setattr(cpp_builder, "get_cpp_compiler", missing)
+    with pytest.raises(ConfigError, match=r"compile=True on CPU needs a C\+\+ compiler"):
+        BatchedDreamEnv(2, random_model(), fills, normalizer=norm, seed=0, compile=True)
+    BatchedDreamEnv(2, random_model(), fills, normalizer=norm, seed=0)  # eager needs none
 
 
 def test_bf16_gates_keep_the_weights_to_16_bits():

@@ -252,8 +252,10 @@ class AgentConfig:
     (on CPU the 512-unit dream at 16 dreams is bound by reading its weights, which bfloat16
     halves; the judges of `choose` dream in float32)."""
     compile: bool = False
-    """torch.compile the dreams' MDN head and sampling, and on CPU use the fused C++ LSTM cell
-    (`dream.kernels`; a C++ compiler is needed, about 30 s on first use)."""
+    """torch.compile each agent step of the training dreams whole (`dream.core.Dreamer`; on
+    CPU a C++ compiler is needed, and the first step compiles for about 35-50 s). The
+    evaluation dreams stay eager: they run a few per cent of the agent steps, fewer seconds
+    than compiling them would take."""
 
     def steps_per_env(self) -> int:
         return self.n_steps or max(1, math.ceil(TABLE1.n_steps / self.n_envs))
@@ -284,8 +286,9 @@ AGENT_PRESETS: dict[str, AgentConfig] = {
     # 3 000, from 6.67 t to 7.03 t at 10 000 (mean of ten seeds' evaluations, 6 fillings
     # each); the paper's PPO converged after about 10 000. Four restarts: two at a time on
     # two cores take as long as three.
+    # compile: the 16 training dreams' agent steps take about a seventh of the eager time.
     "quick": AgentConfig(episodes=10_000, eval_every=1000, field_fillings=6,
-                         init_command="operator", restarts=4),  # fmt: skip
+                         init_command="operator", restarts=4, compile=True),  # fmt: skip
 }
 """Named agent configurations (the pipeline's presets point here)."""
 
@@ -727,8 +730,11 @@ def _make_ppo(env: Any, config: AgentConfig, tb_dir: Path, command: np.ndarray |
     ppo = PPO(
         "MlpPolicy",
         env,
+        # Adam's fused kernel: one op per step where the loop over the policy's 10 tensors
+        # launches ~100 (a sixth of a minibatch's time at these sizes, on CPU).
         policy_kwargs={"net_arch": {"pi": [HIDDEN], "vf": [HIDDEN]}, "activation_fn": nn.Tanh,
-                       "log_std_init": config.log_std_init},  # fmt: skip
+                       "log_std_init": config.log_std_init,
+                       "optimizer_kwargs": {"fused": True}},  # fmt: skip
         seed=config.seed,
         device=config.device,
         tensorboard_log=str(tb_dir),
@@ -1094,7 +1100,7 @@ def train_agent(
                                seed=config.seed + 1, time_limit=config.time_limit,
                                device=config.device, prime_ticks=prime_ticks,
                                member=follow, mass=config.reward_mass,
-                               precision=config.precision, compile=config.compile)  # fmt: skip
+                               precision=config.precision)  # fmt: skip
     command = median_command(fills, entry.ticks) if config.init_command == "operator" else None
     ppo = _make_ppo(env, config, out / "tensorboard", command)
     world = load_checkpoint(world_dir, map_location=config.device)

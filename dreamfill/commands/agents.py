@@ -116,8 +116,8 @@ def register(app: typer.Typer) -> None:
             str, typer.Option(help="the dreams' LSTM matrix multiply: float32 or bfloat16")
         ] = "float32",
         compile: Annotated[
-            bool, typer.Option(help="torch.compile the dreams' MDN head; on CPU the fused C++ "
-                                    "LSTM cell (needs a C++ compiler)")
+            bool, typer.Option(help="torch.compile each agent step of the training dreams "
+                                    "whole (on CPU it needs a C++ compiler)")
         ] = False,
         jobs: Annotated[
             int, typer.Option(help="restarts trained at once, in processes sharing the torch "

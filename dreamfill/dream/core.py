@@ -44,7 +44,6 @@ from dreamfill.worldmodel.checkpoint import load_ensemble
 from dreamfill.worldmodel.model import MASS_INDEX, N_INPUTS, N_TARGETS, Mixture, WorldModel
 from dreamfill.worldmodel.rollout import Rollout, check_rollout_precision, mixture_mean
 
-from .kernels import fused_lstm_cell
 from .priming import PrimingSet
 
 MASS_RULES = ("followed", "mean")
@@ -52,9 +51,24 @@ MASS_RULES = ("followed", "mean")
 
 K_MAX = LOAD_STEPS_MAX
 """Model steps from the first loading sample to the time limit (the cycle's 1 500)."""
+PRIME_BATCH = 256
+"""Fillings primed together when a dream starts on one not primed yet (`Dreamer._prime`)."""
 THETA_TILT = OBSERVATIONS.index("theta_tilt")
 THETA_LIFT = OBSERVATIONS.index("theta_lift")
 V = OBSERVATIONS.index("v")
+
+
+def require_cpp_compiler() -> None:
+    """A ConfigError unless torch.compile finds a C++ compiler (`compile=True` on CPU)."""
+    from torch._inductor.cpp_builder import get_cpp_compiler  # the search inductor makes
+
+    try:
+        get_cpp_compiler()
+    except Exception as err:  # inductor raises its own types, which vary between releases
+        raise ConfigError(
+            f"compile=True on CPU needs a C++ compiler for torch.compile ({err}); install one "
+            "(g++, or name it in CXX) or dream with compile=False"
+        ) from err
 
 
 class DreamError(UserError, ValueError):
@@ -161,10 +175,11 @@ class Dreamer(Rollout):
 
     `model` is a `WorldModel` or a list of them (ensemble members sharing `normalizer`).
     `precision` "bfloat16" runs the LSTM's matrix multiply in bfloat16 (AMX on recent Intel
-    CPUs); state, gates arithmetic, the MDN head and sampling stay float32. `compile` fuses the
-    MDN head, sampling and end tests with `torch.compile` (one member) and, on CPU, the gate
-    arithmetic with the C++ cell of `kernels` (needs a C++ compiler; the first steps compile,
-    later runs reuse the on-disk caches).
+    CPUs); state, gates arithmetic, the MDN head and sampling stay float32. `compile` fuses an
+    agent step's model steps whole with `torch.compile` (one member; on CPU it needs a C++
+    compiler): about 7x fewer seconds per agent step for the quick preset's 16 dreams, where
+    eager time goes to launching ~110 small ops per model step. The first agent step of each
+    batch size compiles (about 35-50 s; later processes reuse the on-disk cache).
     """
 
     def __init__(
@@ -184,14 +199,12 @@ class Dreamer(Rollout):
             raise ConfigError(f"temperature kappa must be a finite number >= 0, got {kappa!r}")
         check_rollout_precision(precision)
         models = [model] if isinstance(model, WorldModel) else list(model)
-        cpu = models[0].head.weight.device.type == "cpu"
-        # What compiling pays for is the many small ops of the head and sampling; the gates'
-        # multiply is one packed GEMM call and their arithmetic a few in-place passes
-        # (inductor's fused version of those measured slower than eager on this CPU).
-        cell = fused_lstm_cell() if compile and cpu else None
+        if compile and models[0].head.weight.device.type == "cpu":
+            require_cpp_compiler()
+        pack = not compile
         try:
-            super().__init__(models[0], normalizer, kappa, precision, cell)
-            others = [Rollout(m, normalizer, kappa, precision, cell) for m in models[1:]]
+            super().__init__(models[0], normalizer, kappa, precision, pack)
+            others = [Rollout(m, normalizer, kappa, precision, pack) for m in models[1:]]
         except CheckpointError as err:
             raise CheckpointError(f"{source}: {err}") from err
         self.members: list[Rollout] = [self, *others]
@@ -218,9 +231,9 @@ class Dreamer(Rollout):
         self._cache_pi = torch.zeros(n_fills, n_m, m, device=self.device)
         self._cache_mu = torch.zeros(n_fills, n_m, m, N_TARGETS, device=self.device)
         self._cache_ls = torch.zeros(n_fills, n_m, m, N_TARGETS, device=self.device)
-        self._head = self._head_and_sample
+        self._steps = self._model_steps
         if compile:
-            self._head = torch.compile(self._head_and_sample, dynamic=False)
+            self._steps = torch.compile(self._model_steps, dynamic=False, fullgraph=True)
 
     @property
     def n_members(self) -> int:
@@ -231,11 +244,17 @@ class Dreamer(Rollout):
 
     @torch.no_grad()
     def _prime(self, fills: np.ndarray) -> None:
-        """Run every member's LSTM over the priming samples of fillings not primed yet."""
+        """Run every member's LSTM over the priming samples of fillings not primed yet: those
+        asked for, and with them the next unprimed ones up to PRIME_BATCH, since one batched
+        pass costs about what one filling's costs (the progress markers step each sample)."""
+        primed = self._primed.numpy()
         todo = np.unique(fills)
-        todo = todo[~self._primed[torch.from_numpy(todo)].numpy()]
+        todo = todo[~primed[todo]]
         if todo.size == 0:
             return
+        more = np.flatnonzero(~primed)
+        more = more[~np.isin(more, todo)][: max(PRIME_BATCH - todo.size, 0)]
+        todo = np.sort(np.concatenate([todo, more]))
         index = torch.from_numpy(todo).to(self.device)
         hidden = self.hidden_size
         for j, member in enumerate(self.members):
@@ -353,6 +372,46 @@ class Dreamer(Rollout):
         k = k + alive
         return x, m, k, *self._ends(x, k, alive, done, marks, kp)
 
+    def _model_steps(self, h0, c, x, m, k, marks, kp, a_n, u, eps, steps: int):
+        """`steps` model steps of one member's dreams under the normalised commands a_n [N, 3]
+        (u, eps [S, N, ...], None at κ = 0). Returns (h, c, x, m, k, marks, kp, done).
+
+        A function of tensors alone, so that `torch.compile` can fuse it whole (`compile`).
+        Dreams that end are frozen: their h and c are put back after each later LSTM step.
+        Eager, only the ended dreams are indexed, once any has ended (rare); compiled, every
+        dream is masked (a graph has no data-dependent branch, and fused masks cost nothing).
+        """
+        n, hidden = a_n.shape[0], self.hidden_size
+        compiled = torch.compiler.is_compiling()
+        # The model input [h, x̂, a_n, t/T_s] lives in one buffer: the cell writes h into it.
+        inputs = self.buffer(n)
+        h = inputs[:, :hidden]
+        h.copy_(h0)
+        inputs[:, hidden : hidden + MASS_INDEX] = x
+        inputs[:, hidden + MASS_INDEX : -1] = a_n
+        done = torch.zeros(n, dtype=torch.bool, device=self.device)
+        frozen = None
+        for s in range(steps):
+            u_s, eps_s = (u[s], eps[s]) if u is not None else (None, None)
+            inputs[:, -1] = k * self._time_step
+            if compiled:
+                kept_h, kept_c = h.clone(), c
+            elif frozen is not None:
+                kept_h, kept_c = h[frozen], c[frozen]
+            c = self.lstm_step(inputs, c)
+            if compiled:
+                h.copy_(torch.where(done[:, None], kept_h, h))
+                c = torch.where(done[:, None], kept_c, c)
+            elif frozen is not None:
+                h[frozen], c[frozen] = kept_h, kept_c
+            x, m, k, done, ended, marks, kp = self._head_and_sample(
+                h, x, m, k, done, marks, kp, u_s, eps_s
+            )
+            inputs[:, hidden : hidden + MASS_INDEX] = x
+            if not compiled and bool(ended.any()):
+                frozen = torch.nonzero(done)[:, 0]
+        return h.clone(), c, x, m, k, marks, kp, done
+
     @torch.no_grad()
     def act(
         self, dream: Dream, action: torch.Tensor, noise: Noise | None, steps: int
@@ -366,30 +425,13 @@ class Dreamer(Rollout):
         """
         if self.n_members > 1:
             return self._act_ensemble(dream, action, noise, steps)
-        n, hidden = action.shape[0], self.hidden_size
-        x, h, c, m, k = dream[:5]
-        marks, kp = dream.marks, dream.k_progress
-        # The model input [h, x̂, a_n, t/T_s] lives in one buffer: the cell writes h into it.
-        inputs = self.buffer(n)
-        h = inputs[:, :hidden]
-        h.copy_(dream.h)
-        inputs[:, hidden : hidden + MASS_INDEX] = x
-        inputs[:, hidden + MASS_INDEX : -1] = (action - self._act_mean) / self._act_std
-        done = torch.zeros(n, dtype=torch.bool, device=self.device)
-        frozen = None
-        for s in range(steps):
-            u, eps = (noise.u[s], noise.eps[s]) if noise is not None else (None, None)
-            inputs[:, -1] = k * self._time_step
-            if frozen is not None:
-                kept_h, kept_c = h[frozen], c[frozen]
-            c = self.lstm_step(inputs, c)
-            if frozen is not None:
-                h[frozen], c[frozen] = kept_h, kept_c
-            x, m, k, done, ended, marks, kp = self._head(h, x, m, k, done, marks, kp, u, eps)
-            inputs[:, hidden : hidden + MASS_INDEX] = x
-            if bool(ended.any()):  # rare: index the ended dreams, do not mask all
-                frozen = torch.nonzero(done)[:, 0]
-        out = Dream(x, h.clone(), c, m, k, dream.member, dream.dx, dream.dm, marks, kp)
+        a_n = (action - self._act_mean) / self._act_std
+        u, eps = (noise.u, noise.eps) if noise is not None else (None, None)
+        h, c, x, m, k, marks, kp, done = self._steps(
+            dream.h, dream.c, dream.x, dream.m, dream.k, dream.marks, dream.k_progress, a_n,
+            u, eps, steps,
+        )  # fmt: skip
+        out = Dream(x, h, c, m, k, dream.member, dream.dx, dream.dm, marks, kp)
         return out, *self._which_end(x, k, kp, done)
 
     def _act_ensemble(

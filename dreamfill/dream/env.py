@@ -196,8 +196,8 @@ class DreamEnv(gym.Env):
             ensemble's members' m̂ on the same dream; see `core`).
         device: where to load a checkpoint directory (default: CUDA if present, else CPU).
         precision: "float32" or "bfloat16" for the LSTM's matrix multiply.
-        compile: torch.compile the MDN head and sampling, and on CPU use the fused C++ LSTM
-            cell of `dream.kernels` (a C++ compiler is needed; about 30 s on first use).
+        compile: torch.compile each agent step's model steps whole (`Dreamer`; on CPU a C++
+            compiler is needed; the first step of each batch size compiles, 35-50 s).
 
     `reset(options={"fill_id": ID})` primes on that filling instead of a random one.
     """

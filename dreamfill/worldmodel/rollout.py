@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import functools
 import warnings
-from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -68,7 +67,10 @@ def lstm_gates(gates: torch.Tensor, c: torch.Tensor, h_out: torch.Tensor) -> tor
     f, i, o = sig[:, :hidden], sig[:, hidden : 2 * hidden], sig[:, 2 * hidden :]
     g = gates[:, 3 * hidden :].tanh_()
     c_next = torch.addcmul(f * c, i, g)
-    torch.tanh(c_next, out=h_out).mul_(o)
+    if torch.compiler.is_compiling():  # out= into a strided view does not trace; fused anyway
+        h_out.copy_(torch.tanh(c_next) * o)
+    else:
+        torch.tanh(c_next, out=h_out).mul_(o)
     return c_next
 
 
@@ -102,6 +104,8 @@ class GateLinear:
     step's small increment is the difference of large gate terms. The multiply's inputs and
     output stay bf16 (about 8 bits, unbiased enough: see the agreement benchmark).
     `split=False` gives the plain bf16 weights (faster, for measuring what the split costs).
+    `pack=False` keeps the weight unpacked (a plain `F.linear`), for a `torch.compile`d step:
+    inductor lowers only frozen constants to the packed kernels, and picks its own.
     """
 
     def __init__(
@@ -110,6 +114,7 @@ class GateLinear:
         bias: torch.Tensor,
         dtype: torch.dtype,
         split: bool | None = None,
+        pack: bool = True,
     ) -> None:
         self.dtype = dtype
         self.split = dtype == torch.bfloat16 if split is None else split
@@ -124,7 +129,7 @@ class GateLinear:
         else:
             self.weight = weight.detach().to(dtype).contiguous()
             self.bias = bias.detach().to(dtype).contiguous()
-        cpu = weight.device.type == "cpu"
+        cpu = weight.device.type == "cpu" and pack
         if cpu and dtype == torch.float32 and hasattr(torch.ops.mkl, "_mkl_linear"):
             self.kind = "mkl"
         elif cpu and dtype == torch.bfloat16 and onednn_bf16():
@@ -176,8 +181,8 @@ class Rollout:
 
     The model input of a step lives in one buffer [N, H + 10] = [h, x̂, a_n, t/T_s]
     (`buffer`); `lstm_step` writes the new h into it and returns the new c; `predict` turns
-    h into the next x̂ and m̂. `cell` replaces the eager gate arithmetic (`lstm_gates`) by a
-    fused kernel with the same signature (the dream's `compile=True`).
+    h into the next x̂ and m̂. `pack=False` leaves the gates' weight unpacked (`GateLinear`):
+    a `torch.compile`d step (the dream's `compile=True`) picks its own matrix multiply.
     """
 
     def __init__(
@@ -186,7 +191,7 @@ class Rollout:
         normalizer: Normalizer,
         kappa: float,
         precision: str = "float32",
-        cell: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+        pack: bool = True,
     ) -> None:
         check_rollout_precision(precision)
         self.model = model.eval()
@@ -201,8 +206,7 @@ class Rollout:
             order = gate_order(self.hidden_size).to(self.device)
             weight = torch.cat([lstm.weight_hh_l0, lstm.weight_ih_l0], 1)[order]
             bias = (lstm.bias_ih_l0 + lstm.bias_hh_l0)[order]
-            self.gates = GateLinear(weight, bias, PRECISIONS[precision])
-        self._cell = cell or lstm_gates
+            self.gates = GateLinear(weight, bias, PRECISIONS[precision], pack=pack)
         self._coding = normalizer.obs_coding(model.config.residual, self.device)
         self._range = normalizer.obs_bounds(self.device)
 
@@ -241,12 +245,10 @@ class Rollout:
     def lstm_step(self, inputs: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """One LSTM step on the buffer `inputs`: the new h overwrites inputs[:, :H]; returns
         the new c."""
-        gates = self.gates(inputs)
-        if self._cell is lstm_gates:
-            # bfloat16 gates are widened first: σ(f) multiplies c at every step, so rounding
-            # it to bfloat16 would compound over a dream.
-            gates = gates.to(torch.float32)
-        return self._cell(gates, c, inputs[:, : self.hidden_size])
+        # bfloat16 gates are widened first: σ(f) multiplies c at every step, so rounding it to
+        # bfloat16 would compound over a dream.
+        gates = self.gates(inputs).to(torch.float32)
+        return lstm_gates(gates, c, inputs[:, : self.hidden_size])
 
     def predict(
         self,
