@@ -253,7 +253,8 @@ class AgentConfig:
     halves; the judges of `choose` dream in float32)."""
     compile: bool = False
     """torch.compile each agent step of the training dreams whole (`dream.core.Dreamer`; on
-    CPU a C++ compiler is needed, and the first step compiles for about 35-50 s). The
+    CPU a C++ compiler is needed; the first step compiles, about 45-65 s on a fresh machine
+    and a few seconds once inductor's on-disk cache holds it). The
     evaluation dreams stay eager: they run a few per cent of the agent steps, fewer seconds
     than compiling them would take."""
 

@@ -179,7 +179,8 @@ class Dreamer(Rollout):
     agent step's model steps whole with `torch.compile` (one member; on CPU it needs a C++
     compiler): about 7x fewer seconds per agent step for the quick preset's 16 dreams, where
     eager time goes to launching ~110 small ops per model step. The first agent step of each
-    batch size compiles (about 35-50 s; later processes reuse the on-disk cache).
+    batch size compiles (about 45-65 s on a fresh machine; a few seconds for a later process
+    that finds inductor's on-disk cache). bfloat16 compiles too.
     """
 
     def __init__(

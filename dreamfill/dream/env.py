@@ -197,7 +197,8 @@ class DreamEnv(gym.Env):
         device: where to load a checkpoint directory (default: CUDA if present, else CPU).
         precision: "float32" or "bfloat16" for the LSTM's matrix multiply.
         compile: torch.compile each agent step's model steps whole (`Dreamer`; on CPU a C++
-            compiler is needed; the first step of each batch size compiles, 35-50 s).
+            compiler is needed; the first step of each batch size compiles, 45-65 s on a fresh
+            machine).
 
     `reset(options={"fill_id": ID})` primes on that filling instead of a random one.
     """
