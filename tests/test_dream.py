@@ -523,6 +523,28 @@ def test_compiled_dream_equals_eager(fills, norm, residual):
     assert np.abs(out[0] - out[1]).max() < 1e-4  # float rounding, over 1 650 model steps
 
 
+def test_priming_is_batched_and_a_filling_primes_the_same_in_any_batch(fills, norm, monkeypatch):
+    """A start on an unprimed filling primes it with the next unprimed ones, up to PRIME_BATCH,
+    and what a filling's priming gives does not depend on which others share its pass."""
+    import dreamfill.dream.core as core
+
+    monkeypatch.setattr(core, "PRIME_BATCH", 3)
+    model = random_model()
+    batched = BatchedDreamEnv(1, model, fills, kappa=0.0, normalizer=norm, seed=0).dreamer
+    n = len(batched.priming)
+    assert n > 4
+    batched.start(np.array([n - 1]), None)
+    assert batched._primed.nonzero()[:, 0].tolist() == [0, 1, n - 1]
+    batched.start(np.array([0, 2]), None)  # 0 is cached; 2 brings 3 and 4 with it
+    assert batched._primed.nonzero()[:, 0].tolist() == [0, 1, 2, 3, 4, n - 1]
+    monkeypatch.setattr(core, "PRIME_BATCH", 1)
+    alone = BatchedDreamEnv(1, model, fills, kappa=0.0, normalizer=norm, seed=0).dreamer
+    for i in (0, 3, n - 1):
+        a, b = alone.start(np.array([i]), None), batched.start(np.array([i]), None)
+        assert torch.allclose(a.h, b.h, atol=1e-6) and torch.allclose(a.x, b.x, atol=1e-6)
+        assert torch.equal(a.marks, b.marks) and torch.equal(a.k_progress, b.k_progress)
+
+
 def test_a_compiled_dream_without_a_cpp_compiler_is_refused_up_front(fills, norm, monkeypatch):
     """compile=True on CPU checks for inductor's C++ compiler before any dream is built."""
     from torch._inductor import cpp_builder

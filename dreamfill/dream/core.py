@@ -253,9 +253,8 @@ class Dreamer(Rollout):
         todo = todo[~primed[todo]]
         if todo.size == 0:
             return
-        more = np.flatnonzero(~primed)
-        more = more[~np.isin(more, todo)][: max(PRIME_BATCH - todo.size, 0)]
-        todo = np.sort(np.concatenate([todo, more]))
+        more = np.setdiff1d(np.flatnonzero(~primed), todo)[: max(PRIME_BATCH - todo.size, 0)]
+        todo = np.union1d(todo, more)
         index = torch.from_numpy(todo).to(self.device)
         hidden = self.hidden_size
         for j, member in enumerate(self.members):
