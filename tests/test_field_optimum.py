@@ -211,3 +211,16 @@ def test_peak_power_is_the_loading_maximum_of_drive_plus_hydraulic():
     want = np.where(loading, tr["power"], -np.inf).max(axis=0)
     assert fill.peak_power.tolist() == want.tolist()
     assert (fill.peak_power_cycle >= fill.peak_power).all()
+
+
+def test_materials_in_processes_give_the_numbers_of_one_after_another():
+    from dreamfill.field.optimum import optimum
+
+    config = replace(TINY, materials=("gravel-0-64", "sand-0-4"), piles=1)
+    one_by_one = optimum(config)
+    in_processes = optimum(config, jobs=2)
+    assert json.dumps(in_processes, sort_keys=True) == json.dumps(one_by_one, sort_keys=True)
+    assert list(in_processes["materials"]) == ["gravel-0-64", "sand-0-4"]
+    assert in_processes["cross_material"]["rows"].keys() == {"sand-0-4"}
+    with pytest.raises(ConfigError, match="jobs = 0"):
+        optimum(config, jobs=0)

@@ -77,6 +77,9 @@ def register(app: typer.Typer) -> None:
             int | None, typer.Option(help="fresh piles the final policies are scored on")
         ] = None,
         quick: bool = typer.Option(False, help="a tiny budget and pile count, to try the command"),
+        jobs: int = typer.Option(
+            1, help="materials searched at a time, each in a process of its own (the same results)"
+        ),
         figure: Annotated[
             Path | None,
             typer.Option(help="figure of the best program (default: next to --json, .png)"),
@@ -116,7 +119,7 @@ def register(app: typer.Typer) -> None:
             seed=seed,
             **sizes,
         )
-        result = optimum(config, progress=True)
+        result = optimum(config, progress=True, jobs=jobs)
         typer.echo(format_table(result))
         from dreamfill.field import FIELD_VERSION
 

@@ -658,17 +658,27 @@ def resolve_material(spec: str) -> Material:
     )
 
 
-def optimum(config: OptimumConfig, progress: bool = False) -> dict:
-    """Search every material of `config`; the results, the cross-material table and targets."""
+def optimum(config: OptimumConfig, progress: bool = False, jobs: int = 1) -> dict:
+    """Search every material of `config`; the results, the cross-material table and targets.
+
+    `jobs` > 1 searches that many materials at a time, each in a spawned process of its own
+    (a field batch runs on one core, so up to one job per core divides the time). Every
+    material's searches draw from streams keyed by its name, so the results are those of one
+    material after another."""
+    if jobs < 1:
+        raise ConfigError(f"optimum: jobs = {jobs}; expected ≥ 1")
     machine = resolve_machine(config.machine)
     materials = [resolve_material(m) for m in config.materials]
     names = [m.name for m in materials]
     if len(set(names)) != len(names):
         raise ConfigError(f"optimum: materials {names} repeat a name")
-    results, best = {}, {}
-    for material in materials:
-        results[material.name], policies = optimise_material(config, machine, material, progress)
-        best[material.name] = policies["program"]
+    jobs = min(jobs, len(materials))
+    if jobs == 1:
+        found = [optimise_material(config, machine, m, progress) for m in materials]
+    else:
+        found = _optimise_in_processes(config, machine, materials, jobs, progress)
+    results = {m.name: entry for m, (entry, _) in zip(materials, found, strict=True)}
+    best = {m.name: policies["program"] for m, (_, policies) in zip(materials, found, strict=True)}
     result = {
         "config": asdict(config),
         "machine": machine.name,
@@ -678,6 +688,30 @@ def optimum(config: OptimumConfig, progress: bool = False) -> dict:
     }
     result["targets"] = targets(result)
     return result
+
+
+def _optimise_in_processes(
+    config: OptimumConfig,
+    machine: Machine,
+    materials: Sequence[Material],
+    jobs: int,
+    progress: bool,
+) -> list[tuple[dict, dict[str, np.ndarray]]]:
+    """`optimise_material` for every material, `jobs` at a time in spawned processes; in
+    `materials` order."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+        futures = [pool.submit(optimise_material, config, machine, m) for m in materials]
+        done = tqdm(as_completed(futures), total=len(futures), unit="material",
+                    desc=f"optimum ({jobs} at a time)", disable=not progress)  # fmt: skip
+        for _ in done:
+            pass
+        return [f.result() for f in futures]
 
 
 # -------------------------------------------------------------------------------- verdicts
