@@ -213,14 +213,24 @@ def test_peak_power_is_the_loading_maximum_of_drive_plus_hydraulic():
     assert (fill.peak_power_cycle >= fill.peak_power).all()
 
 
-def test_materials_in_processes_give_the_numbers_of_one_after_another():
-    from dreamfill.field.optimum import optimum
+def test_materials_in_processes_give_the_numbers_of_one_after_another(monkeypatch):
+    import dreamfill.field.optimum as opt
 
+    pools = []
+    spawn = opt._optimise_in_processes
+
+    def counted(config, machine, materials, jobs, progress):
+        pools.append(jobs)
+        return spawn(config, machine, materials, jobs, progress)
+
+    monkeypatch.setattr(opt, "_optimise_in_processes", counted)
     config = replace(TINY, materials=("gravel-0-64", "sand-0-4"), piles=1)
-    one_by_one = optimum(config)
-    in_processes = optimum(config, jobs=2)
+    one_by_one = opt.optimum(config)
+    assert pools == []  # serially: no pool
+    in_processes = opt.optimum(config, jobs=2)
+    assert pools == [2]  # the materials went to a pool of two processes
     assert json.dumps(in_processes, sort_keys=True) == json.dumps(one_by_one, sort_keys=True)
     assert list(in_processes["materials"]) == ["gravel-0-64", "sand-0-4"]
     assert in_processes["cross_material"]["rows"].keys() == {"sand-0-4"}
     with pytest.raises(ConfigError, match="jobs = 0"):
-        optimum(config, jobs=0)
+        opt.optimum(config, jobs=0)

@@ -707,9 +707,8 @@ def _optimise_in_processes(
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
         futures = [pool.submit(optimise_material, config, machine, m) for m in materials]
-        done = tqdm(as_completed(futures), total=len(futures), unit="material",
-                    desc=f"optimum ({jobs} at a time)", disable=not progress)  # fmt: skip
-        for _ in done:
+        for _ in tqdm(as_completed(futures), total=len(futures), unit="material",
+                      desc=f"optimum ({jobs} at a time)", disable=not progress):  # fmt: skip
             pass
         return [f.result() for f in futures]
 
