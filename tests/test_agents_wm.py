@@ -591,6 +591,40 @@ def test_member_picks_the_world_model_the_policy_runs_beside(data, ensemble):
                     progress=False)  # fmt: skip
 
 
+
+def test_follow_drawn_dreams_every_member_through_the_policys_member(data, ensemble, monkeypatch):
+    """follow = drawn: the training and evaluation dreams draw their member per episode and
+    hand the policy member 1's state (the env's own test checks what that means); the policy
+    is saved with member 1. One world model, or an unknown rule, is refused."""
+    import dreamfill.dream
+
+    root, path, _ = data
+    made = []
+
+    class Spy(dreamfill.dream.BatchedDreamEnv):
+        def __init__(self, *args, **kwargs):
+            made.append((kwargs.get("member"), kwargs.get("observe")))
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(dreamfill.dream, "BatchedDreamEnv", Spy)
+    out = root / "agent-drawn"
+    config = AgentConfig(episodes=2, n_envs=2, n_steps=8, eval_every=2, eval_dreams=2,
+                         field_fillings=0, member=1, follow="drawn")  # fmt: skip
+    train_agent(ensemble, path, out, config, progress=False)
+    assert made == [(None, 1), (None, 1)]  # the training and the evaluation dreams
+    from dreamfill import savedmodel
+
+    assert savedmodel.sha256(out / "last" / "world_model" / "weights.pt") == savedmodel.sha256(
+        ensemble / "member-1" / "weights.pt"
+    )
+    with pytest.raises(ConfigError, match="follow 'drawn' needs an ensemble"):
+        train_agent(root / "wm", path, root / "drawn-single", replace(config, member=0),
+                    progress=False)  # fmt: skip
+    with pytest.raises(ConfigError, match="follow must be one of"):
+        train_agent(ensemble, path, root / "drawn-bad", replace(config, follow="all"),
+                    progress=False)  # fmt: skip
+    assert not (root / "drawn-bad").exists()
+
 def test_transfer_check_runs_dream_against_field(data):
     root, path, fills = data
     from dreamfill.agents.transfer import transfer_check

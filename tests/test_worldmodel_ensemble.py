@@ -142,6 +142,31 @@ def test_different_members_disagree_and_each_dream_follows_its_member(dfills, no
     assert np.allclose(obs[0], obs_alone[0], atol=1e-5)
 
 
+
+def test_observe_gives_one_members_state_in_every_members_dream(dfills, norm):
+    """observe = 0 with members drawn per dream: each dream runs its followed member's
+    dynamics (the same x̂ as without observe), but the state z is member 0's, as member 0
+    reads that dream's samples beside it."""
+    members = [random_model(hidden=8, seed=s) for s in (1, 2, 3)]
+    envs = [BatchedDreamEnv(12, members, dfills, kappa=0.0, normalizer=norm, seed=0,
+                            observe=o) for o in (None, 0)]  # fmt: skip
+    plain, seen = (env.reset() for env in envs)
+    chosen = envs[1]._members.copy()
+    assert np.array_equal(chosen, envs[0]._members) and set(chosen.tolist()) == {0, 1, 2}
+    hidden = 8
+    for _ in range(3):
+        for env in envs:
+            env.step_async(np.tile([0.5, 0.2, 0.7], (12, 1)))
+        (plain, *_), (seen, _, dones, _) = (env.step_wait() for env in envs)
+        assert np.array_equal(plain[:, :6], seen[:, :6])  # the followed member's x̂
+        state = envs[1]._dream.h.view(12, 3, hidden)[:, 0].cpu().numpy()
+        assert np.array_equal(seen[~dones, 6 : 6 + hidden], state[~dones])
+        other = chosen != 0
+        assert not np.allclose(plain[other, 6 : 6 + hidden], seen[other, 6 : 6 + hidden])
+        assert np.array_equal(plain[~other], seen[~other])  # member 0's own dreams
+    with pytest.raises(ConfigError, match="observe 3"):
+        BatchedDreamEnv(2, members, dfills, normalizer=norm, observe=3)
+
 def test_penalty_and_terminate_guards(dfills, norm):
     """penalty: reward − λ·max(dx, dm) every step; terminate: reward 0 and the end where the
     disagreement passes the threshold."""

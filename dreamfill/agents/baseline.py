@@ -15,7 +15,7 @@ the penetration sample on.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -26,6 +26,7 @@ from torch import nn
 from tqdm import tqdm
 
 from dreamfill import savedmodel
+from dreamfill.agents.config import ILConfig as ILConfig  # re-exported
 from dreamfill.dataset import fingerprint, split_fills
 from dreamfill.errors import CheckpointError, ConfigError
 from dreamfill.logs.fills import read_fills
@@ -37,28 +38,6 @@ INPUT_INDEX = np.array([OBSERVATIONS.index(name) for name in INPUTS])
 WEIGHTS = "weights.pt"
 CURVES = "curves.csv"
 KINDS = ("baseline", "baseline_rl")
-
-
-@dataclass(frozen=True)
-class ILConfig:
-    """Architecture and training of the imitation baseline."""
-
-    window: int = 16
-    """Samples of each input the CNN sees (Fig. 9)."""
-    channels: int = 3
-    """Output channels of the 1-D convolution (Fig. 9)."""
-    kernel: int = 3
-    """Convolution kernel width [samples] (not given in the paper)."""
-    epochs: int = 40
-    """Passes over the training windows."""
-    batch_size: int = 256
-    """Windows per gradient step."""
-    lr: float = 1e-3
-    """Adam learning rate."""
-    test_fraction: float = 0.05
-    """Share of fillings held out for the reported loss (the paper's 95/5)."""
-    seed: int = 0
-    """Seed of the split, the initial weights and the batch order."""
 
 
 class CNNPolicy(nn.Module):

@@ -38,7 +38,7 @@ penalty for getting stuck; the return-to-go of a sample is the sum of its remain
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -54,64 +54,11 @@ from dreamfill.agents.baseline import (
     save_baseline,
     windows_of,
 )
+from dreamfill.agents.config import FinetuneConfig as FinetuneConfig  # re-exported
 from dreamfill.agents.fieldrun import FieldResult, run_fillings, summarize
 from dreamfill.cycle import reward
-from dreamfill.errors import ConfigError
-from dreamfill.field.machines import MACHINES
-from dreamfill.field.materials import MATERIALS
 from dreamfill.field.pile import make_piles
-from dreamfill.signals import ACT_HIGH, ACT_LOW, DT, T_LOAD_MAX, W1
-
-
-@dataclass(frozen=True)
-class FinetuneConfig:
-    """The fine-tune on the target pile."""
-
-    material: str = "gravel-0-64"
-    """Material of the target pile (field catalogue)."""
-    machine: str = "L576"
-    """Machine (field catalogue)."""
-    fillings: int = 20
-    """Fillings on the field, in total (the paper: 20)."""
-    parallel: int = 1
-    """Piles filled side by side (fillings / parallel each); 1: one pile, fillings in a row."""
-    noise: float = 0.1
-    """Standard deviation of the exploration noise on each command (OU, 0.3 s)."""
-    beta: float = 1.0
-    """AWR temperature on standardised advantages."""
-    max_weight: float = 20.0
-    """Largest AWR weight."""
-    anchor: float = 1.0
-    """Weight of the squared distance to the starting (IL) policy's commands on the buffer's
-    samples: a trust region, so 20 noisy outcomes cannot drag the policy far."""
-    epochs: int = 5
-    """Passes over the buffer after each round of fillings."""
-    lr: float = 3e-4
-    """Adam learning rate."""
-    batch_size: int = 256
-    """Samples per gradient step."""
-    time_cost: float = 0.5
-    """Reward lost over the whole 22.5 s limit (dense time term)."""
-    stuck_cost: float = 0.5
-    """Reward lost when the machine gets stuck."""
-    w1: float = W1
-    """Reward normaliser [kg] (Eq. 14)."""
-    eval_fillings: int = 0
-    """Fillings on fresh piles of the material before and after, without noise (0: none; these
-    are a test, not part of the fine-tune)."""
-    seed: int = 0
-    """Seed of the piles, the machine noise and the exploration."""
-
-    def check(self) -> None:
-        if self.material not in MATERIALS:
-            raise ConfigError(f"--material {self.material!r}: expected one of {list(MATERIALS)}")
-        if self.machine not in MACHINES:
-            raise ConfigError(f"--machine {self.machine!r}: expected one of {list(MACHINES)}")
-        if self.fillings < 1 or self.parallel < 1 or self.fillings % self.parallel:
-            raise ConfigError(
-                f"--fillings {self.fillings} must be a positive multiple of --parallel "
-                f"{self.parallel}"
-            )
+from dreamfill.signals import ACT_HIGH, ACT_LOW, DT, T_LOAD_MAX
 
 
 class NoisyCarry(NamedTuple):

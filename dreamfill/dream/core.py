@@ -497,14 +497,18 @@ class Dreamer(Rollout):
             f"{dream.k[bad].cpu().numpy()[:10].tolist()}); the checkpoint is unusable for dreaming"
         )
 
-    def observation(self, dream: Dream) -> np.ndarray:
-        """z = (x̂, h, c) [N, 6 + 2H] float32 for the agent (§4.3.2), of the followed member."""
+    def observation(self, dream: Dream, observe: int | None = None) -> np.ndarray:
+        """z = (x̂, h, c) [N, 6 + 2H] float32 for the agent (§4.3.2): the state of the followed
+        member, or of member `observe` in every dream. That member has read the same samples
+        x̂ and commands as the followed one, as a controller's world model reads a machine's
+        sensors beside it (Fig. 6) while another member's dream plays the machine."""
         h, c = dream.h, dream.c
         if self.n_members > 1:
             n, hidden = h.shape[0], self.hidden_size
             rows = torch.arange(n, device=self.device)
-            h = h.view(n, self.n_members, hidden)[rows, dream.member]
-            c = c.view(n, self.n_members, hidden)[rows, dream.member]
+            which = dream.member if observe is None else observe
+            h = h.view(n, self.n_members, hidden)[rows, which]
+            c = c.view(n, self.n_members, hidden)[rows, which]
         return torch.cat([dream.x, h, c], 1).to(torch.float32).cpu().numpy()
 
     def mass_kg(self, dream: Dream) -> np.ndarray:

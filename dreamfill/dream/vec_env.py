@@ -48,7 +48,10 @@ from .table1 import KAPPA
 class BatchedDreamEnv(VecEnv):
     """`n_envs` dreams of one world model; the other arguments are `DreamEnv`'s, and `member`:
     the ensemble member every dream follows (None: one drawn per episode). A policy that runs
-    beside one member on the machine trains on that member's state, the others only judge."""
+    beside one member on the machine trains on that member's state, the others only judge,
+    unless `observe` names it: then the observation is that member's state in every dream,
+    whichever member the dream follows (with `member=None`, the policy meets every member's
+    dynamics and mass head through the eyes of the one it runs beside)."""
 
     def __init__(
         self,
@@ -73,6 +76,7 @@ class BatchedDreamEnv(VecEnv):
         prime_ticks: int = 0,
         member: int | None = None,
         mass: str = "followed",
+        observe: int | None = None,
     ) -> None:
         if not (isinstance(n_envs, int) and n_envs >= 1):
             raise ConfigError(f"n_envs must be a positive integer, got {n_envs!r}")
@@ -83,11 +87,12 @@ class BatchedDreamEnv(VecEnv):
             prime_ticks, mass,
         )
         self.kappa, self.w1, self.time_limit = self.dreamer.kappa, float(w1), time_limit
-        if member is not None and not 0 <= member < self.dreamer.n_members:
-            raise ConfigError(
-                f"member {member!r}: the world model has {self.dreamer.n_members} member(s)"
-            )
-        self.member = member
+        for name, value in (("member", member), ("observe", observe)):
+            if value is not None and not 0 <= value < self.dreamer.n_members:
+                raise ConfigError(
+                    f"{name} {value!r}: the world model has {self.dreamer.n_members} member(s)"
+                )
+        self.member, self.observe = member, observe
         self.render_mode = None  # read by VecEnv.__init__ through get_attr
         super().__init__(n_envs, observation_space(self.dreamer.hidden_size), action_space())
         self._rngs = [seeding.np_random(None)[0] for _ in range(n_envs)]
@@ -140,7 +145,7 @@ class BatchedDreamEnv(VecEnv):
         self.reset_infos = self._infos(self._dream, np.arange(self.num_envs))
         self._reset_seeds()
         self._reset_options()
-        return self.dreamer.observation(self._dream)
+        return self.dreamer.observation(self._dream, self.observe)
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions
@@ -171,7 +176,7 @@ class BatchedDreamEnv(VecEnv):
         for info, h in zip(infos, halted, strict=True):
             info["halted"] = bool(h)
         dones = terminated | truncated
-        obs = dreamer.observation(dream)
+        obs = dreamer.observation(dream, self.observe)
         ended = np.flatnonzero(dones)
         if ended.size:
             for i in ended:
@@ -184,7 +189,7 @@ class BatchedDreamEnv(VecEnv):
             where = torch.from_numpy(ended).to(dreamer.device)
             for old, new in zip(dream, fresh, strict=True):
                 old[where] = new
-            obs[ended] = dreamer.observation(Dream(*(f[where] for f in dream)))
+            obs[ended] = dreamer.observation(Dream(*(f[where] for f in dream)), self.observe)
             for j, info in zip(ended, self._infos(fresh, ended), strict=True):
                 self.reset_infos[j] = info
         self._dream = dream

@@ -15,9 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from dreamfill.agents.baseline import ILConfig
-from dreamfill.agents.finetune import FinetuneConfig
-from dreamfill.agents.wm import AGENT_PRESETS, AgentConfig
+from dreamfill.agents.config import AGENT_PRESETS, AgentConfig, FinetuneConfig, ILConfig
 from dreamfill.errors import ConfigError
 from dreamfill.logs.worksite import PRESETS as WORKSITE_PRESETS
 from dreamfill.logs.worksite import FillsConfig, WorksiteConfig, explore_sets
