@@ -523,6 +523,28 @@ def test_compiled_dream_equals_eager(fills, norm, residual):
     assert np.abs(out[0] - out[1]).max() < 1e-4  # float rounding, over 1 650 model steps
 
 
+
+@pytest.mark.slow
+def test_compiled_ensemble_dream_equals_eager(fills, norm):
+    """The same for an ensemble whose dreams follow members drawn per episode, read through
+    member 0 (`observe`), with the members' disagreement (slow: it compiles)."""
+    out, ends, spread = [], [], []
+    for compile in (False, True):
+        models = [random_model(hidden=16, seed=s) for s in (1, 2)]
+        env = BatchedDreamEnv(3, models, fills, normalizer=norm, seed=4, compile=compile,
+                              observe=0)  # fmt: skip
+        obs, dones, dis = [env.reset()], [], []
+        for _ in range(110):
+            o, _, done, infos = env.step(np.tile([0.3, 0.1, 0.6], (3, 1)))
+            obs.append(o)
+            dones.append(done)
+            dis.append([i["disagreement_x"] for i in infos])
+        out.append(np.stack(obs))
+        ends.append(np.stack(dones))
+        spread.append(np.array(dis))
+    assert ends[0].any() and np.array_equal(ends[0], ends[1])
+    assert np.abs(out[0] - out[1]).max() < 1e-4 and np.abs(spread[0] - spread[1]).max() < 1e-4
+
 def test_priming_is_batched_and_a_filling_primes_the_same_in_any_batch(fills, norm, monkeypatch):
     """A start on an unprimed filling primes it with the next unprimed ones, up to PRIME_BATCH,
     and what a filling's priming gives does not depend on which others share its pass."""

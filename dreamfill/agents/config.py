@@ -220,10 +220,10 @@ class AgentConfig:
     member above; `drawn`, a member drawn for each dream and episode, every one equally
     likely, while the policy still reads `member`'s state, computed on that dream's samples
     as it is on a machine's (Fig. 6), and the reward is the followed member's m̂. A policy
-    then earns only what every member's dream grants (the ensembles of ME-TRPO and MBPO);
-    one that exploits one member's errors meets them in a third of its episodes at most.
-    Needs a `train-wm --ensemble K` world model; all K are stepped (about K times the cost,
-    and eager: `compile` applies to one member)."""
+    then earns only what every member's dream grants (the ensembles of ME-TRPO and MBPO):
+    one that exploits one member's errors is paid for it in 1/K of its episodes. Needs a
+    `train-wm --ensemble K` world model; all K are stepped (about K times one member's cost,
+    `compile` included)."""
     device: str = "cpu"
     """Torch device of the dreams and the policy."""
     precision: str = "float32"

@@ -176,9 +176,10 @@ class Dreamer(Rollout):
     `model` is a `WorldModel` or a list of them (ensemble members sharing `normalizer`).
     `precision` "bfloat16" runs the LSTM's matrix multiply in bfloat16 (AMX on recent Intel
     CPUs); state, gates arithmetic, the MDN head and sampling stay float32. `compile` fuses an
-    agent step's model steps whole with `torch.compile` (one member; on CPU it needs a C++
-    compiler): about 7x fewer seconds per agent step for the quick preset's 16 dreams, where
-    eager time goes to launching ~110 small ops per model step. The first agent step of each
+    agent step's model steps whole with `torch.compile` (one member or all of an ensemble's;
+    on CPU it needs a C++ compiler): about 7x fewer seconds per agent step for the quick
+    preset's 16 dreams of one member, where eager time goes to launching ~110 small ops per
+    model step. The first agent step of each
     batch size compiles (about 45-65 s on a fresh machine; a few seconds for a later process
     that finds inductor's on-disk cache). bfloat16 compiles too.
     """
@@ -232,9 +233,11 @@ class Dreamer(Rollout):
         self._cache_pi = torch.zeros(n_fills, n_m, m, device=self.device)
         self._cache_mu = torch.zeros(n_fills, n_m, m, N_TARGETS, device=self.device)
         self._cache_ls = torch.zeros(n_fills, n_m, m, N_TARGETS, device=self.device)
-        self._steps = self._model_steps
+        self._steps, self._ensemble_steps = self._model_steps, self._ensemble_model_steps
         if compile:
             self._steps = torch.compile(self._model_steps, dynamic=False, fullgraph=True)
+            self._ensemble_steps = torch.compile(self._ensemble_model_steps, dynamic=False,
+                                                 fullgraph=True)  # fmt: skip
 
     @property
     def n_members(self) -> int:
@@ -438,24 +441,35 @@ class Dreamer(Rollout):
         self, dream: Dream, action: torch.Tensor, noise: Noise | None, steps: int
     ) -> tuple[Dream, torch.Tensor, torch.Tensor, torch.Tensor]:
         """`act` for K members: each steps its own LSTM on the followed member's x̂."""
-        n, hidden = action.shape[0], self.hidden_size
-        x, m, k, member = dream.x, dream.m, dream.k, dream.member
-        marks, kp = dream.marks, dream.k_progress
-        rows = torch.arange(n, device=self.device)
         a_n = (action - self._act_mean) / self._act_std
+        u, eps = (noise.u, noise.eps) if noise is not None else (None, None)
+        h, c, x, m, k, marks, kp, done, dx, dm = self._ensemble_steps(
+            dream.h, dream.c, dream.x, dream.m, dream.k, dream.member, dream.marks,
+            dream.k_progress, a_n, u, eps, steps,
+        )  # fmt: skip
+        out = Dream(x, h, c, m, k, dream.member, dx, dm, marks, kp)
+        return out, *self._which_end(x, k, kp, done)
+
+    def _ensemble_model_steps(self, h0, c0, x, m, k, member, marks, kp, a_n, u, eps, steps: int):
+        """`_model_steps` for K members, a function of tensors alone (`compile` fuses it):
+        every member steps its LSTM on the followed member's x̂ and the commands; the dream
+        takes the followed member's draw (and m̂, or the members' mean m̂). Returns (h, c, x,
+        m, k, marks, kp, done, dx, dm), h and c laid out as `Dream`'s."""
+        n, hidden = a_n.shape[0], self.hidden_size
+        rows = torch.arange(n, device=self.device)
         bufs, cs = [], []
         for j, r in enumerate(self.members):
             buf = r.buffer(n)
-            buf[:, :hidden] = dream.h[:, j * hidden : (j + 1) * hidden]
+            buf[:, :hidden] = h0[:, j * hidden : (j + 1) * hidden]
             buf[:, hidden : hidden + MASS_INDEX] = x
             buf[:, hidden + MASS_INDEX : -1] = a_n
             bufs.append(buf)
-            cs.append(dream.c[:, j * hidden : (j + 1) * hidden])
+            cs.append(c0[:, j * hidden : (j + 1) * hidden])
         done = torch.zeros(n, dtype=torch.bool, device=self.device)
         dx = torch.zeros(n, device=self.device)
         dm = torch.zeros(n, device=self.device)
         for s in range(steps):
-            u, eps = (noise.u[s], noise.eps[s]) if noise is not None else (None, None)
+            u_s, eps_s = (u[s], eps[s]) if u is not None else (None, None)
             alive = ~done
             xs, ms, means = [], [], []
             for j, r in enumerate(self.members):
@@ -465,7 +479,7 @@ class Dreamer(Rollout):
                 c_new = r.lstm_step(buf, cs[j])
                 buf[:, :hidden] = torch.where(alive[:, None], buf[:, :hidden], kept_h)
                 cs[j] = torch.where(alive[:, None], c_new, kept_c)
-                x_j, m_j, mix = r.predict(buf[:, :hidden], x, u, eps)
+                x_j, m_j, mix = r.predict(buf[:, :hidden], x, u_s, eps_s)
                 xs.append(x_j)
                 ms.append(m_j)
                 means.append(mixture_mean(mix))
@@ -480,8 +494,7 @@ class Dreamer(Rollout):
             for buf in bufs:
                 buf[:, hidden : hidden + MASS_INDEX] = x
         h = torch.cat([buf[:, :hidden] for buf in bufs], 1)
-        out = Dream(x, h, torch.cat(cs, 1), m, k, member, dx, dm, marks, kp)
-        return out, *self._which_end(x, k, kp, done)
+        return h, torch.cat(cs, 1), x, m, k, marks, kp, done, dx, dm
 
     def check_finite(self, dream: Dream, fills: np.ndarray) -> None:
         """Raise DreamError if any dream holds NaN or inf (never hand garbage to the agent)."""
