@@ -121,7 +121,7 @@ TINY = PipelinePreset(
     world_model_more=1,
     agent=AgentConfig(episodes=16, n_envs=4, n_steps=32, eval_every=16, eval_dreams=4,
                       field_fillings=1, restarts=2, choose="validated", judge="every",
-                      choose_dreams=4),  # fmt: skip
+                      follow="drawn", choose_dreams=4),  # fmt: skip
     validation=FillsConfig(machine="validation", operator="op-v", material=TEST_MATERIAL, n=4,
                            faces=2),  # fmt: skip
     imitation=FillsConfig(machine="L576", operator="op-a", material="blasted-rock-0-200", n=4,
@@ -148,14 +148,21 @@ QUICK = PipelinePreset(
     # cost it 244 s (README, "Five members").
     world_model_members=3,
     world_model_more=2,
-    agent=replace(AGENT_PRESETS["quick"], choose="validated", judge="every"),
+    # Every restart's dreams follow a member drawn per episode, the policy reading the
+    # validated member's state (`follow = "drawn"`): on two draws on the AVX2 host the kept
+    # controller went from 3 to 3 and from 1 to 3 of issue 12's 6 targets, its return on the
+    # test pile from 0.573 to 0.586 and from 0.161 to 0.513, and all 8 restarts filled 10/10
+    # where 3 of draw 2's 4 had not; it costs the PPO stage about 300 s (README, "PPO in
+    # every member's dream").
+    agent=replace(AGENT_PRESETS["quick"], choose="validated", judge="every", follow="drawn"),
 )
 """`make demo`: ~1 000 recorded fillings and 600 of exploring operators with dithered
 commands, the 64-unit residual world model (`dream`) as a 3-member ensemble (5 where none of
 the three is within 10.5 % on the validation set), PPO (Table 1) for
-10 000 dream episodes from the operators' median command, four seeds, two at a time, all in
-the dream of the member whose dream predicts the validation set's final masses best
-(`AgentConfig.choose = "validated"`), and the one every member's dream rates best on average
+10 000 dream episodes from the operators' median command, four seeds, two at a time, all
+beside the member whose dream predicts the validation set's final masses best
+(`AgentConfig.choose = "validated"`) in every member's dream (`follow = "drawn"`), and the one
+every member's dream rates best on average
 (`judge = "every"`), 10 trials on three materials. Every member judging, not the validated
 one alone, and why 600 exploring fillings and not 1 200: README, "Which dreams judge"."""
 
