@@ -213,8 +213,9 @@ class AgentConfig:
     """Dreams per judging member of the choice among restarts (primed on the training
     fillings)."""
     member: int = 0
-    """Ensemble member (of a `train-wm --ensemble K` world model) the dreams follow and the
-    controller runs beside and is saved with. Without a guard only that member is stepped."""
+    """Ensemble member (of a `train-wm --ensemble K` world model) the controller runs beside
+    and is saved with, and the dreams follow (with `follow = member`). Without a guard, the
+    mean m̂ or drawn dreams only that member is stepped."""
     follow: str = "member"
     """Whose dynamics and mass head PPO's dreams (training and evaluation) run: `member`, the
     member above; `drawn`, a member drawn for each dream and episode, every one equally
