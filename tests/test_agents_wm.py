@@ -620,10 +620,12 @@ def test_follow_drawn_dreams_every_member_through_the_policys_member(data, ensem
     with pytest.raises(ConfigError, match="follow 'drawn' needs an ensemble"):
         train_agent(root / "wm", path, root / "drawn-single", replace(config, member=0),
                     progress=False)  # fmt: skip
-    with pytest.raises(ConfigError, match="follow must be one of"):
-        train_agent(ensemble, path, root / "drawn-bad", replace(config, follow="all"),
-                    progress=False)  # fmt: skip
-    assert not (root / "drawn-bad").exists()
+    for restarts in (1, 2):  # refused before anything is written, restarts or not
+        with pytest.raises(ConfigError, match="follow must be one of"):
+            train_agent(ensemble, path, root / "drawn-bad", replace(config, follow="all",
+                        restarts=restarts, choose="own" if restarts == 1 else "all"),
+                        progress=False)  # fmt: skip
+        assert not (root / "drawn-bad").exists()
 
 def test_transfer_check_runs_dream_against_field(data):
     root, path, fills = data

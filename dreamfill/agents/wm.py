@@ -857,6 +857,8 @@ def train_agent(
         raise ConfigError(f"judge must be one of {JUDGES}, got {config.judge!r}")
     if config.reward_mass not in MASS_RULES:
         raise ConfigError(f"reward_mass must be one of {MASS_RULES}, got {config.reward_mass!r}")
+    if config.follow not in FOLLOW:
+        raise ConfigError(f"follow must be one of {FOLLOW}, got {config.follow!r}")
     check_options(config.time_limit, config.w1)  # the dream's, before anything is written
     check_rollout_precision(config.precision)
     if config.restarts > 1:
@@ -879,8 +881,6 @@ def train_agent(
         )
     if config.guard not in GUARD_NAMES:
         raise ConfigError(f"guard must be one of {GUARD_NAMES}, got {config.guard!r}")
-    if config.follow not in FOLLOW:
-        raise ConfigError(f"follow must be one of {FOLLOW}, got {config.follow!r}")
     state: dict = {}
     if resume:
         if not (last_dir / savedmodel.META).is_file():
