@@ -13,9 +13,11 @@ Without --model/--data it uses an untrained `paper` preset model, synthetic prim
 Normalizer fitted on them; their tilt statistics put the exit angle far out, so the untrained
 dreams run to the 22.5 s limit (as long real dreams do) instead of ending at random at once.
 With an untrained model the bfloat16/float32 check is trivial (every dream is truncated): pass
-a trained checkpoint for it. `--compile` also measures `compile=True` (torch.compile of the
-MDN head and sampling plus the fused C++ LSTM cell). Every rate is the best of `--trials`
-timed runs: on a shared machine the best run is the one least disturbed by other work.
+a trained checkpoint for it. `--compile` also measures `compile=True` (an agent step's model
+steps compiled whole: one graph per batch size and precision, about a minute each to compile on
+a fresh machine, so the recompile limit is raised to their number). Every rate is the best of
+`--trials` timed runs: on a shared machine the best run is the one least disturbed by other
+work. `--members 3` times ensemble dreams (the dream PPO trains in, `follow = "drawn"`).
 """
 
 from __future__ import annotations
@@ -38,7 +40,12 @@ from dreamfill.savedmodel import write_text_atomic
 from dreamfill.signals import ACTION_REPEAT, DT, OBSERVATIONS
 from dreamfill.worldmodel.model import N_INPUTS, WorldModel, sample
 from dreamfill.worldmodel.presets import model_config
+from dreamfill.worldmodel.rollout import onednn_bf16
 
+SKIP_BF16 = (
+    "this CPU has no AVX-512 for oneDNN's packed bfloat16 linear; the plain bfloat16 kernel "
+    "runs about 10x slower than float32 (--bf16-anyway times it)"
+)
 ACTION = np.array([0.5, 0.2, 0.8], dtype=np.float32)
 """The fixed policy: tilt back, lift a little, most throttle."""
 
@@ -214,7 +221,14 @@ def main() -> None:
     p.add_argument("--model", help="world-model checkpoint directory (default: untrained paper)")
     p.add_argument("--data", help="fills Parquet file for priming (default: synthetic)")
     p.add_argument("--sizes", default="1,16,64,256,1024", help="N of the batched runs")
-    p.add_argument("--precisions", default="float32,bfloat16")
+    p.add_argument(
+        "--precisions",
+        default="float32,bfloat16",
+        help="bfloat16 is skipped (with the agreement check) on a CPU where oneDNN cannot pack "
+        "it, unless named alone or with --bf16-anyway: there it runs about 10x slower than "
+        "float32 and the check's 1 000 dreams take about half an hour",
+    )
+    p.add_argument("--bf16-anyway", action="store_true", help="time bfloat16 on such a CPU too")
     p.add_argument("--compile", action="store_true", help="also measure with torch.compile")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--trials", type=int, default=3, help="timed runs per rate (best is kept)")
@@ -224,9 +238,10 @@ def main() -> None:
     p.add_argument(
         "--members",
         default="",
-        help="ensemble sizes K to time (e.g. 1,3,5; float32 eager at --sizes; members are "
-        "copies of the model with re-drawn weights); empty: skip",
+        help="ensemble sizes K to time (e.g. 1,3,5; float32 at --member-sizes, eager and with "
+        "--compile compiled; members are copies of the model with perturbed weights); empty: skip",
     )
+    p.add_argument("--member-sizes", default="16,256", help="N of the ensemble runs")
     p.add_argument("--only-members", action="store_true", help="time the ensembles only")
     args = p.parse_args()
     if args.agreement_seeds < 1:
@@ -270,9 +285,8 @@ def main() -> None:
     )
 
     if args.members:
-        result["ensemble"] = ensemble_rates(
-            base, model, [int(k) for k in args.members.split(",")], sizes, args
-        )
+        ks, ns = ([int(v) for v in arg.split(",")] for arg in (args.members, args.member_sizes))
+        result["ensemble"] = ensemble_rates(base, model, ks, ns, args)
         if args.only_members:
             finish(args, result)
             return
@@ -283,9 +297,18 @@ def main() -> None:
     }
     print(f"reference lstm_cell loop: {result['reference_lstm_cell']}")
 
-    variants = [(prec, False) for prec in args.precisions.split(",")]
+    precisions = args.precisions.split(",")
+    if len(precisions) > 1 and "bfloat16" in precisions and not (args.bf16_anyway or onednn_bf16()):
+        precisions.remove("bfloat16")
+        result["skipped_bfloat16"] = SKIP_BF16
+        print(f"bfloat16 skipped: {SKIP_BF16}")
+    variants = [(prec, False) for prec in precisions]
     if args.compile:
-        variants += [(prec, True) for prec in args.precisions.split(",")]
+        variants += [(prec, True) for prec in precisions]
+        # One process compiles the model steps for every N and precision: more graphs of one
+        # function than dynamo's default limit (8) admits.
+        limit = torch._dynamo.config.recompile_limit
+        torch._dynamo.config.recompile_limit = max(limit, len(sizes) * len(precisions))
     for precision, compiled in variants:
         key = precision + ("_compiled" if compiled else "")
         table = {}
@@ -322,7 +345,7 @@ def main() -> None:
     if "float32" in result:
         result["batched"] = {n: v["agent_steps_per_s"] for n, v in result["float32"].items()}
     # Eager only: the compiled dream computes the same within 1e-5 (tests/test_dream.py).
-    if args.agreement_dreams > 0:
+    if args.agreement_dreams > 0 and "bfloat16" in precisions:
         kwargs = {k: v for k, v in base.items() if k != "seed"}
         result["agreement"] = a = agreement(kwargs, args.agreement_dreams, args.agreement_seeds)
         f32, bf16 = a["means"]["float32"], a["means"]["bfloat16"]
@@ -355,7 +378,8 @@ def finish(args, result: dict) -> None:
 
 
 def ensemble_rates(base: dict, model: WorldModel, ks: list[int], sizes: list[int], args) -> dict:
-    """Agent steps/s of ensemble dreams of K members (float32 eager), and per member."""
+    """Agent steps/s of ensemble dreams of K members (float32; eager, and compiled with
+    --compile), and per member. Keys "K=3,N=16" (eager) and "K=3,N=16,compiled"."""
     normalizer = base.get("normalizer") or base["model"].normalizer
     table: dict = {}
     for k in ks:
@@ -369,12 +393,13 @@ def ensemble_rates(base: dict, model: WorldModel, ks: list[int], sizes: list[int
             members.append(other)
         kwargs = base | {"model": members if k > 1 else model, "normalizer": normalizer}
         for n in sizes:
-            rate, _ = batched_rate(kwargs | {"precision": "float32"}, n, args.trials, args.seconds)
-            table[f"K={k},N={n}"] = {"agent_steps_per_s": rate, "per_member": rate * k}
-            print(
-                f"ensemble K={k} N={n:5d}: {rate:8.0f} agent steps/s "
-                f"({rate * k:8.0f} member-steps/s)"
-            )
+            for compiled in (False, True) if args.compile else (False,):
+                run = kwargs | {"precision": "float32", "compile": compiled}
+                rate, _ = batched_rate(run, n, args.trials, args.seconds)
+                key = f"K={k},N={n}" + (",compiled" if compiled else "")
+                table[key] = {"agent_steps_per_s": rate, "per_member": rate * k}
+                print(f"ensemble {key:20s}: {rate:8.0f} agent steps/s "
+                      f"({rate * k:8.0f} member-steps/s)")  # fmt: skip
     return table
 
 

@@ -34,7 +34,7 @@ BENCHMARKS = {
     # both cores, as issue 4's training goals are stated (the dream benchmark sets its own 2)
     "worldmodel": ("worldmodel_speed.py", ["--threads", "2"],
                    ["--presets", "paper", "--min-time", "0.7", "--threads", "2"], True),
-    "dream": ("dream_speed.py", ["--compile"],
+    "dream": ("dream_speed.py", ["--compile", "--members", "3"],
               ["--sizes", "1,256", "--trials", "1", "--seconds", "0.7",
                "--agreement-dreams", "200", "--agreement-seeds", "2"], True),
     "field_predictability": ("field_predictability.py", [],
@@ -85,6 +85,12 @@ def _get(d, *keys):
     return d
 
 
+def _or_skipped(dream: dict | None, *keys):
+    """A bfloat16 figure of the dream benchmark, or why it was skipped (None: not run)."""
+    value, reason = _get(dream, *keys), _get(dream, "skipped_bfloat16")
+    return f"skipped: {reason}" if value is None and reason else value
+
+
 def rows(results: dict) -> list[tuple[str, str, object, str, str]]:
     """(benchmark, figure, value, goal, issue) — goals from the issues that set them."""
     f, lab, ws = results.get("field"), results.get("label"), results.get("worksite")
@@ -104,8 +110,17 @@ def rows(results: dict) -> list[tuple[str, str, object, str, str]]:
         ("dream", "BatchedDreamEnv N=256 float32 [agent steps/s]",
          _get(dr, "float32", "256", "agent_steps_per_s"), ">= 6000", "5"),
         ("dream", "BatchedDreamEnv N=256 bf16 [agent steps/s]",
-         _get(dr, "bfloat16", "256", "agent_steps_per_s"), ">= 15000", "5"),
-        ("dream", "bf16 vs float32 within 2 %", _get(dr, "agreement", "within_2_percent"),
+         _or_skipped(dr, "bfloat16", "256", "agent_steps_per_s"), ">= 15000", "5"),
+        ("dream", "BatchedDreamEnv N=256 float32, compiled [agent steps/s]",
+         _get(dr, "float32_compiled", "256", "agent_steps_per_s"), ">= 6000", "5"),
+        ("dream", "BatchedDreamEnv N=16 float32, compiled (PPO's N) [agent steps/s]",
+         _get(dr, "float32_compiled", "16", "agent_steps_per_s"), "—", "5"),
+        ("dream", "3 members' dreams N=16 float32, compiled [agent steps/s]",
+         _get(dr, "ensemble", "K=3,N=16,compiled", "agent_steps_per_s"), "—", "10"),
+        ("dream", "3 members' dreams N=16 float32, eager [agent steps/s]",
+         _get(dr, "ensemble", "K=3,N=16", "agent_steps_per_s"), "—", "10"),
+        ("dream", "bf16 vs float32 within 2 %",
+         _or_skipped(dr, "agreement", "within_2_percent"),
          "true", "5"),
         ("tick_latency", "torch tick p99 [ms]", _get(tl, "torch", "p99_ms"), "<= 0.5", "11"),
         ("tick_latency", "onnxruntime tick p99 [ms]", _get(tl, "onnxruntime", "p99_ms"),
@@ -137,6 +152,8 @@ def rows(results: dict) -> list[tuple[str, str, object, str, str]]:
 def _met(value, goal: str) -> str:
     if value is None:
         return "not run"
+    if isinstance(value, str) and value.startswith("skipped"):
+        return "skipped"
     try:
         if goal.startswith(">= "):
             return "met" if float(value) >= float(goal[3:]) else "**NOT met**"

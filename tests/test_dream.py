@@ -523,6 +523,22 @@ def test_compiled_dream_equals_eager(fills, norm, residual):
     assert np.abs(out[0] - out[1]).max() < 1e-4  # float rounding, over 1 650 model steps
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_a_compiled_dream_compiles_once_for_its_batch(fills, norm, precision):
+    """Every agent step after the first reuses the first one's graph: at N = 1 too (where a
+    returned h could keep the step buffer's row stride) and in bfloat16 (whose split input
+    had a buffer cache the graph guarded on; slow)."""
+    torch._dynamo.reset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the plain bfloat16 kernel's, on a CPU without AVX-512
+        env = BatchedDreamEnv(1, random_model(hidden=16), fills, normalizer=norm, seed=4,
+                              compile=True, precision=precision)  # fmt: skip
+    env.reset()
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        for _ in range(110):  # past the time limit: the dream has ended and restarted
+            env.step(np.array([[0.3, 0.1, 0.6]]))
+
 
 @pytest.mark.slow
 def test_compiled_ensemble_dream_equals_eager(fills, norm):
@@ -544,6 +560,7 @@ def test_compiled_ensemble_dream_equals_eager(fills, norm):
         spread.append(np.array(dis))
     assert ends[0].any() and np.array_equal(ends[0], ends[1])
     assert np.abs(out[0] - out[1]).max() < 1e-4 and np.abs(spread[0] - spread[1]).max() < 1e-4
+
 
 def test_priming_is_batched_and_a_filling_primes_the_same_in_any_batch(fills, norm, monkeypatch):
     """A start on an unprimed filling primes it with the next unprimed ones, up to PRIME_BATCH,

@@ -413,7 +413,9 @@ class Dreamer(Rollout):
             inputs[:, hidden : hidden + MASS_INDEX] = x
             if not compiled and bool(ended.any()):
                 frozen = torch.nonzero(done)[:, 0]
-        return h.clone(), c, x, m, k, marks, kp, done
+        # contiguous_format: a plain clone keeps the buffer's row stride at N = 1, and the
+        # next compiled call would see a new stride (a recompile).
+        return h.clone(memory_format=torch.contiguous_format), c, x, m, k, marks, kp, done
 
     @torch.no_grad()
     def act(

@@ -158,6 +158,11 @@ class GateLinear:
     def _split_input(self, x: torch.Tensor) -> torch.Tensor:
         """[x, 1, x, 1] in bf16, in a buffer kept per batch size (its ones written once)."""
         n, k = x.shape
+        if torch.compiler.is_compiling():
+            # A graph makes its own (fused): looking the buffer up would guard on the cache,
+            # and the call after the one that filled it would compile again.
+            one = x.new_ones(n, 1)
+            return torch.cat([x, one, x, one], 1).to(self.dtype)
         buf = self._split_in.get(n)
         if buf is None or buf.device != x.device:
             buf = torch.ones(n, 2 * (k + 1), dtype=self.dtype, device=x.device)
