@@ -35,7 +35,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from dreamfill.cycle import STUCK_STEPS, progress_step, reached_exit
+from dreamfill.cycle import LOAD_STEPS_MAX, STUCK_STEPS, progress_step, reached_exit
 from dreamfill.dataset import Normalizer, filter_fills, split_fills
 from dreamfill.dream.fidelity import (
     CounterfactualConfig,
@@ -59,7 +59,6 @@ B = ACTION_REPEAT
 N_OBS = len(OBSERVATIONS)
 N_STATE = 2 * N_OBS
 TILT, LIFT, V = (OBSERVATIONS.index(s) for s in ("theta_tilt", "theta_lift", "v"))
-LOAD_STEPS_MAX = round(T_LOAD_MAX / DT)
 
 
 def block_states(x: np.ndarray, a: np.ndarray, offset: int) -> tuple[np.ndarray, np.ndarray]:
