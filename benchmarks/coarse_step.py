@@ -36,7 +36,7 @@ from torch import nn
 from tqdm import tqdm
 
 from dreamfill.cycle import LOAD_STEPS_MAX, STUCK_STEPS, progress_step, reached_exit
-from dreamfill.dataset import Normalizer, filter_fills, split_fills
+from dreamfill.dataset import Normalizer, Sequences, filter_fills, split_fills
 from dreamfill.dream.fidelity import (
     CounterfactualConfig,
     _loading,
@@ -48,9 +48,10 @@ from dreamfill.dream.fidelity import (
     run_field,
     spearman,
 )
+from dreamfill.errors import ConfigError
 from dreamfill.logs.fills import read_fills
 from dreamfill.savedmodel import write_text_atomic
-from dreamfill.signals import ACTION_REPEAT, ACTIONS, DT, OBSERVATIONS, T_LOAD_MAX, prime_length
+from dreamfill.signals import ACTION_REPEAT, DT, OBSERVATIONS, T_LOAD_MAX, prime_length
 from dreamfill.worldmodel.checkpoint import load_ensemble
 from dreamfill.worldmodel.evaluate import WARMUP
 from dreamfill.worldmodel.train import combine_fills
@@ -87,19 +88,16 @@ class Coarse(nn.Module):
 
 
 class Data:
-    """Normalised fillings (x, a, final mass) and the block-increment scale."""
+    """Normalised fillings (x [n, 6], a [n, 3], final mass), in `dataset.Sequences`' order."""
 
     def __init__(self, fills: pl.DataFrame, norm: Normalizer) -> None:
-        self.norm = norm
-        self.x, self.a, self.m = [], [], []
-        for _, g in fills.sort(["fill_id", "t"]).group_by("fill_id", maintain_order=True):
-            obs = torch.from_numpy(g.select(OBSERVATIONS).to_numpy().astype(np.float32))
-            act = torch.from_numpy(g.select(ACTIONS).to_numpy().astype(np.float32))
-            t = torch.from_numpy(g["t"].to_numpy().astype(np.float32))
-            inp = norm.inputs(obs, act, t).numpy()
-            self.x.append(inp[:, :N_OBS])
-            self.a.append(inp[:, N_OBS : N_OBS + 3])
-            self.m.append(float(norm.encode_mass(torch.tensor(g["mass"][0])).item()))
+        seqs = Sequences(fills, norm, keep_raw=False)
+        self.norm, self.fill_ids = norm, seqs.fill_ids
+        cuts = zip(seqs.offsets[:-1], seqs.offsets[1:], strict=True)
+        inputs = [seqs.inputs[a:b].numpy() for a, b in cuts]
+        self.x = [inp[:, :N_OBS] for inp in inputs]
+        self.a = [inp[:, N_OBS : N_OBS + 3] for inp in inputs]
+        self.m = seqs.m.tolist()
 
     def sequences(self, idx, offsets):
         """Padded (inputs [N, L, 16], targets [N, L, 13], mask [N, L]) for fillings idx."""
@@ -179,6 +177,9 @@ def coarse_dream(model, scale, norm: Normalizer, records, programs, kappa, repea
         inp = norm.inputs(*(torch.from_numpy(np.asarray(v[:p], np.float32)) for v in (obs, act)),
                           torch.arange(p) * DT).numpy()  # fmt: skip
         o = p % B
+        if p - o < 2 * B:
+            raise ConfigError(f"coarse dream: the operator's filling on pile {rec.pile_id} "
+                              f"primes {p} samples, under two blocks of {B}; use another seed")
         s, c = block_states(inp[:, :N_OBS], inp[:, N_OBS : N_OBS + 3], o)
         tb = (o + B * np.arange(len(s)) + B - 1) * DT / T_LOAD_MAX
         # the progress markers after the true primed samples
@@ -340,16 +341,23 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(1)
     data_dir = args.run / "data"
+    needed = [data_dir / "fills.parquet", data_dir / "validation.parquet",
+              args.run / "eval_wm" / "metrics.json",
+              args.run / "models" / "world_model"]  # fmt: skip
+    missing = [str(f) for f in needed if not f.exists()]
+    if missing:
+        raise SystemExit(f"--run {args.run}: not a finished `dreamfill pipeline` run directory; "
+                         f"missing {', '.join(missing)}")  # fmt: skip
+    if args.json is not None and args.json.exists():
+        raise SystemExit(f"{args.json} exists; choose another file or remove it first")
     paths = [data_dir / "fills.parquet", *sorted(data_dir.glob("explore-*.parquet"))]
     fills = combine_fills([read_fills(f) for f in paths])
     train_f, test_f = split_fills(fills, 0.05, seed=0)
     norm = Normalizer.fit(train_f)
     data = Data(fills, norm)
-    ids = sorted(fills["fill_id"].unique().to_list())  # the order of Data's fillings
-    test_ids = set(test_f["fill_id"].unique().to_list())
-    train_idx = np.array([i for i, f in enumerate(ids) if f not in test_ids])
-    test_idx = np.array([i for i, f in enumerate(ids) if f in test_ids])
-    print(f"{len(ids)} fillings ({len(test_idx)} held out) from {len(paths)} files")
+    held_out = np.isin(data.fill_ids, test_f["fill_id"].unique().to_numpy())
+    train_idx, test_idx = np.flatnonzero(~held_out), np.flatnonzero(held_out)
+    print(f"{len(data.fill_ids)} fillings ({len(test_idx)} held out) from {len(paths)} files")
 
     # eval-wm's h = dream set: the validation fillings after the paper's filter
     val_f, _ = filter_fills(read_fills(data_dir / "validation.parquet"))

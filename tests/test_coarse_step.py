@@ -7,12 +7,12 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
-import polars as pl
 import torch
+from test_dream import synthetic_fills
 
 from dreamfill.cycle import STUCK_STEPS
 from dreamfill.dataset import Normalizer
-from dreamfill.signals import ACTIONS, DT, OBSERVATIONS, prime_length
+from dreamfill.signals import DT, OBSERVATIONS, prime_length
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "coarse_step.py"
 _SPEC = importlib.util.spec_from_file_location("coarse_step", _PATH)
@@ -20,23 +20,6 @@ cs = importlib.util.module_from_spec(_SPEC)
 _SPEC.loader.exec_module(cs)
 
 torch.set_num_threads(1)
-
-
-def long_fills(n: int = 4, seed: int = 0) -> pl.DataFrame:
-    """Fillings of 300–500 samples (priming spans whole blocks), signals on ramps."""
-    rng = np.random.default_rng(seed)
-    frames = []
-    for i in range(n):
-        length = int(rng.integers(300, 500))
-        ramp = np.linspace(0.0, 1.0, length)
-        cols = {"fill_id": np.full(length, i), "t": np.arange(length) * DT}
-        for k, name in enumerate(OBSERVATIONS):
-            cols[name] = (10 * (k + 1) * ramp + rng.normal(0, 1, length)).astype(np.float32)
-        for name in ACTIONS:
-            cols[name] = rng.uniform(0, 1, length).astype(np.float32)
-        cols["mass"] = np.full(length, 7000.0 + 500 * i)
-        frames.append(pl.DataFrame(cols))
-    return pl.concat(frames)
 
 
 def still_model() -> cs.Coarse:
@@ -59,7 +42,7 @@ def test_blocks_are_the_last_sample_and_the_mean_and_the_last_one_is_padded():
 
 def test_h_dream_of_a_model_that_predicts_no_change_is_persistence_from_the_priming_end():
     """The free run starts at the last primed sample (p − 1) and is scored from p + 1 on."""
-    fills = long_fills()
+    fills = synthetic_fills(4, lengths=(300, 500))  # priming spans whole blocks
     norm = Normalizer.fit(fills)
     data = cs.Data(fills, norm)
     spread = np.ones(len(OBSERVATIONS))
@@ -81,7 +64,7 @@ def test_h_dream_of_a_model_that_predicts_no_change_is_persistence_from_the_prim
 def test_a_dream_that_stands_still_ends_stuck_two_seconds_after_its_last_progress():
     """Primed on a lift that rises 1° a sample (progress at every one, the wheels still),
     a model predicting no change makes no progress after the priming's last sample."""
-    norm = Normalizer.fit(long_fills())
+    norm = Normalizer.fit(synthetic_fills(4, lengths=(300, 500)))
     records = []
     for n in (320, 451):
         obs = np.zeros((n, len(OBSERVATIONS)))

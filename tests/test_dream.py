@@ -29,12 +29,15 @@ torch.set_num_threads(1)
 TILT = OBSERVATIONS.index("theta_tilt")
 
 
-def synthetic_fills(n: int = 12, seed: int = 0) -> pl.DataFrame:
-    """A fills table of n short fillings with plausible signals, 3 piles, 2 materials."""
+def synthetic_fills(
+    n: int = 12, seed: int = 0, lengths: tuple[int, int] = (40, 120)
+) -> pl.DataFrame:
+    """A fills table of n fillings (short by default: `lengths` samples, the upper end
+    excluded) with plausible signals, 3 piles, 2 materials."""
     rng = np.random.default_rng(seed)
     frames = []
     for i in range(n):
-        length = int(rng.integers(40, 120))
+        length = int(rng.integers(*lengths))
         ramp = np.linspace(0.0, 1.0, length)
         cols = {
             "fill_id": np.full(length, 100 + i),

@@ -214,8 +214,8 @@ class AgentConfig:
     fillings)."""
     member: int = 0
     """Ensemble member (of a `train-wm --ensemble K` world model) the controller runs beside
-    and is saved with, and the dreams follow (with `follow = member`). Without a guard, the
-    mean m̂ or drawn dreams only that member is stepped."""
+    and is saved with, and the dreams follow (with `follow = member`). Only that member is
+    stepped unless a guard, the mean m̂ or drawn dreams need every member."""
     follow: str = "member"
     """Whose dynamics and mass head PPO's dreams (training and evaluation) run: `member`, the
     member above; `drawn`, a member drawn for each dream and episode, every one equally

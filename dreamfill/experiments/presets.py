@@ -162,9 +162,9 @@ the three is within 10.5 % on the validation set), PPO (Table 1) for
 10 000 dream episodes from the operators' median command, four seeds, two at a time, all
 beside the member whose dream predicts the validation set's final masses best
 (`AgentConfig.choose = "validated"`) in every member's dream (`follow = "drawn"`), and the one
-every member's dream rates best on average
-(`judge = "every"`), 10 trials on three materials. Every member judging, not the validated
-one alone, and why 600 exploring fillings and not 1 200: README, "Which dreams judge"."""
+every member's dream rates best on average (`judge = "every"`), 10 trials on three materials.
+Every member judging, not the validated one alone, and why 600 exploring fillings and not
+1 200: README, "Which dreams judge"."""
 
 PAPER = PipelinePreset(
     name="paper",
